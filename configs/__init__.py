@@ -1,0 +1,1 @@
+"""ml_collections configs; installed as the subpackage ``xoftr_jax.configs``."""

@@ -1,0 +1,71 @@
+"""Default XoFTR configuration, mirroring the official ``get_cfg_defaults(inference=True)``.
+
+Nested by concern: ``config.model`` (architecture and matching thresholds, the
+lower-cased official ``xoftr`` node), ``config.loss`` and ``config.preprocess``
+(the official test-time image loading).
+"""
+import ml_collections
+
+
+def get_config():
+  config = ml_collections.ConfigDict()
+
+  model = config.model = ml_collections.ConfigDict()
+  model.resolution = (8, 2)          # coarse / fine stride w.r.t. the input image
+  model.fine_window_size = 5         # window at 1/2 scale
+  model.medium_window_size = 3       # window at 1/4 scale
+  # Matmul precision of the jitted model ('highest' = true float32 everywhere;
+  # 'default' lets GPUs/TPUs use TF32/bf16 passes).
+  model.matmul_precision = 'highest'
+
+  model.resnet = ml_collections.ConfigDict()
+  model.resnet.initial_dim = 128
+  model.resnet.block_dims = (128, 196, 256)   # 1/2, 1/4, 1/8
+
+  model.coarse = ml_collections.ConfigDict()
+  model.coarse.d_model = 256
+  # Present in the official config but unused by its model (the LoFTR MLP is
+  # 2 * d_model wide); kept so the config mirrors the official one key by key.
+  model.coarse.d_ffn = 256
+  model.coarse.nhead = 8
+  model.coarse.layer_names = ('self', 'cross') * 4
+  model.coarse.attention = 'linear'
+
+  model.match_coarse = ml_collections.ConfigDict()
+  model.match_coarse.d_model = 256
+  model.match_coarse.thr = 0.3
+  model.match_coarse.border_rm = 2
+  model.match_coarse.match_type = 'dual_softmax'
+  model.match_coarse.dsmax_temperature = 0.1
+  model.match_coarse.train_coarse_percent = 0.2
+  model.match_coarse.train_pad_num_gt_min = 200
+  # Static-shape output: coarse match slots per pair (padded, with a validity
+  # mask). Candidates beyond it are dropped lowest-confidence first and counted
+  # in the `num_overflow` output.
+  model.match_coarse.max_matches = 1024
+
+  model.fine = ml_collections.ConfigDict()
+  model.fine.dsmax_temperature = 0.1
+  model.fine.thr = 0.1
+  model.fine.mlp_hidden_dim_coef = 2
+  model.fine.nhead_fine_level = 8
+  model.fine.nhead_medium_level = 7
+
+  model.pretrain_patch_size = 64
+
+  loss = config.loss = ml_collections.ConfigDict()
+  loss.focal_alpha = 0.25
+  loss.focal_gamma = 2.0
+  loss.pos_weight = 1.0
+  loss.neg_weight = 1.0
+  loss.coarse_weight = 0.5
+  loss.fine_weight = 0.3
+  loss.sub_weight = 1e4
+
+  # Official test-time loading: gray, longer side resized to 640, both sides
+  # floored to a multiple of `df`.
+  pre = config.preprocess = ml_collections.ConfigDict()
+  pre.resize = 640
+  pre.df = 8
+
+  return config

@@ -1,0 +1,29 @@
+"""Shared test fixtures: where ../shared is, and skipping cleanly without it."""
+import os
+import pathlib
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+SHARED = pathlib.Path(os.environ.get('XOFTR_SHARED', REPO.parent / 'shared'))
+FIXTURES = SHARED / 'fixtures' / 'reference'
+DATA = SHARED / 'data'
+
+
+def _require(path: pathlib.Path) -> pathlib.Path:
+  if not path.exists():
+    pytest.skip(f'{path} is absent (it lives beside the repository as ../shared; '
+                'set XOFTR_SHARED to point elsewhere)')
+  return path
+
+
+@pytest.fixture(scope='session')
+def fixtures_dir() -> pathlib.Path:
+  """`../shared/fixtures/reference`: golden data from the official model."""
+  return _require(FIXTURES)
+
+
+@pytest.fixture(scope='session')
+def data_dir() -> pathlib.Path:
+  """`../shared/data`: real visible/thermal images (RoadScene, METU samples)."""
+  return _require(DATA)
