@@ -12,6 +12,8 @@ DATA = SHARED / 'data'
 
 def _require(path: pathlib.Path) -> pathlib.Path:
   if not path.exists():
+    if os.environ.get('XOFTR_REQUIRE_SHARED'):
+      pytest.fail(f'{path} is absent but XOFTR_REQUIRE_SHARED is set (CI must not pass by skipping)')
     pytest.skip(f'{path} is absent (it lives beside the repository as ../shared; '
                 'set XOFTR_SHARED to point elsewhere)')
   return path
