@@ -1,0 +1,184 @@
+"""The XoFTR matcher: backbone -> coarse transformer -> coarse matching -> fine process -> fine matching.
+
+`XoFTR(config.model)` is a Flax linen module; `__call__` maps an image pair to
+`K = max_matches` match slots per pair with a validity mask, with static shapes
+throughout, so `model.apply` is one `jax.jit`. Intermediates of every stage are
+sown into the `'intermediates'` collection (free unless requested with
+`mutable=['intermediates']`), which the parity tests compare with the official
+model's.
+"""
+from typing import Any, Optional
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from xoftr_jax import coarse_matching as cm
+from xoftr_jax.backbone import ResNet82, normalize_image
+from xoftr_jax.coarse_transformer import LocalFeatureTransformer
+from xoftr_jax.fine_matching import FineMatches, FineSubMatching
+from xoftr_jax.fine_process import FineProcess
+from xoftr_jax.position_encoding import sine_position_encoding
+
+
+@flax.struct.dataclass
+class XoFTROutput:
+  """Model outputs; `[B, K, ...]` per match slot.
+
+  keypoints0/1 `[B, K, 2]`: final (x, y) in input pixels times `scale0/1`;
+  confidence `[B, K]`: fine confidence; valid `[B, K]`: a final match.
+  keypoints0_c/1_c `[B, K, 2]`: coarse keypoints (cell top-left corner x 8,
+  as the official code); coarse: the coarse slots; fine: per-slot fine data.
+  """
+  keypoints0: jax.Array
+  keypoints1: jax.Array
+  confidence: jax.Array
+  valid: jax.Array
+  keypoints0_c: jax.Array
+  keypoints1_c: jax.Array
+  coarse: cm.CoarseMatches
+  fine: FineMatches
+
+
+def check_inputs(image0, image1, mask0, mask1, coarse_stride: int):
+  """Raises ValueError naming the problem for inputs the model cannot take."""
+  for name, img in (('image0', image0), ('image1', image1)):
+    if img.ndim != 4 or img.shape[-1] != 1:
+      raise ValueError(f'{name} must be [B, H, W, 1] (gray, NHWC), got shape {tuple(img.shape)}')
+    if not jnp.issubdtype(img.dtype, jnp.floating):
+      raise ValueError(f'{name} must be floating point in [0, 1], got dtype {img.dtype}')
+    h, w = img.shape[1:3]
+    if h % coarse_stride or w % coarse_stride:
+      raise ValueError(f'{name} size {h}x{w} (HxW) is not a multiple of {coarse_stride}; '
+                       'resize or pad it')
+  if image0.shape[0] != image1.shape[0]:
+    raise ValueError(f'batch sizes differ: image0 {image0.shape[0]}, image1 {image1.shape[0]}')
+  if (mask0 is None) != (mask1 is None):
+    raise ValueError('give both mask0 and mask1 or neither')
+  for name, mask, img in (('mask0', mask0, image0), ('mask1', mask1, image1)):
+    if mask is None:
+      continue
+    want = (img.shape[0], img.shape[1] // coarse_stride, img.shape[2] // coarse_stride)
+    if tuple(mask.shape) != want:
+      raise ValueError(f'{name} must be the coarse mask {want} [B, H/{coarse_stride}, '
+                       f'W/{coarse_stride}], got {tuple(mask.shape)}')
+
+
+class XoFTR(nn.Module):
+  """XoFTR; `config` is the `config.model` node of `configs/xoftr_default.py`."""
+  config: Any
+
+  def setup(self):
+    c = self.config
+    self.backbone = ResNet82(c.resnet.initial_dim, tuple(c.resnet.block_dims))
+    self.loftr_coarse = LocalFeatureTransformer(c.coarse.d_model, c.coarse.nhead,
+                                                tuple(c.coarse.layer_names), c.coarse.attention)
+    self.coarse_matching = cm.CoarseMatching(c.match_coarse.d_model,
+                                             c.match_coarse.dsmax_temperature)
+    self.fine_process = FineProcess(tuple(c.resnet.block_dims), c.fine_window_size,
+                                    c.medium_window_size, c.fine.nhead_fine_level,
+                                    c.fine.nhead_medium_level, c.fine.mlp_hidden_dim_coef)
+    self.fine_matching = FineSubMatching(c.resnet.block_dims[0], c.fine_window_size,
+                                         c.fine.dsmax_temperature, c.fine.thr)
+
+  def extract(self, image0, image1, train: bool = False):
+    """Normalised images -> (feat_c, feat_m, feat_f) per image (NHWC).
+
+    Same-size images go through ONE batched backbone (BatchNorm in training
+    sees both), different sizes through two, as in the official forward.
+    """
+    norm0, norm1 = normalize_image(image0), normalize_image(image1)
+    self.sow('intermediates', 'image0_norm', norm0)
+    self.sow('intermediates', 'image1_norm', norm1)
+    if image0.shape == image1.shape:
+      b = image0.shape[0]
+      feats = self.backbone(jnp.concatenate([norm0, norm1], axis=0), train)
+      feats0, feats1 = tuple(f[:b] for f in feats), tuple(f[b:] for f in feats)
+    else:
+      feats0, feats1 = self.backbone(norm0, train), self.backbone(norm1, train)
+    for n, feats in ((0, feats0), (1, feats1)):
+      for name, f in zip('cmf', feats):
+        self.sow('intermediates', f'feat_{name}{n}', f)
+    return feats0, feats1
+
+  def transform(self, feat_c0, feat_c1, mask0, mask1):
+    """Position encoding + coarse transformer: maps `[B, Hc, Wc, C]` -> tokens `[B, L, C]`."""
+    d = self.config.coarse.d_model
+    tokens = []
+    for feat in (feat_c0, feat_c1):
+      pe = sine_position_encoding(d, feat.shape[1], feat.shape[2])
+      if feat is feat_c0:
+        self.sow('intermediates', 'pe', jnp.asarray(pe))
+      tokens.append((feat + pe).reshape(feat.shape[0], -1, d))
+    f0, f1 = self.loftr_coarse(tokens[0], tokens[1], mask0.astype(tokens[0].dtype),
+                               mask1.astype(tokens[1].dtype))
+    self.sow('intermediates', 'feat_c0_loftr', f0)
+    self.sow('intermediates', 'feat_c1_loftr', f1)
+    return f0, f1
+
+  def __call__(self, image0: jax.Array, image1: jax.Array,
+               mask0: Optional[jax.Array] = None, mask1: Optional[jax.Array] = None,
+               scale0: Optional[jax.Array] = None, scale1: Optional[jax.Array] = None,
+               max_matches: Optional[int] = None) -> XoFTROutput:
+    """Inference. image0 `[B, H0, W0, 1]`, image1 `[B, H1, W1, 1]` floats in [0, 1];
+    mask0/1 optional coarse validity `[B, H/8, W/8]` (True = valid); scale0/1
+    optional `[B, 2]` (w, h) factors applied to the keypoints."""
+    c = self.config
+    stride_c, stride_f = c.resolution
+    check_inputs(image0, image1, mask0, mask1, stride_c)
+    k = max_matches or c.match_coarse.max_matches
+    with jax.default_matmul_precision(c.matmul_precision):
+      (fc0, fm0, ff0), (fc1, fm1, ff1) = self.extract(image0, image1)
+      b, h0c, w0c, _ = fc0.shape
+      _, h1c, w1c, _ = fc1.shape
+      if mask0 is None:
+        mask0 = jnp.ones((b, h0c, w0c), bool)
+        mask1 = jnp.ones((b, h1c, w1c), bool)
+      mask0, mask1 = mask0.astype(bool), mask1.astype(bool)
+      flat0, flat1 = mask0.reshape(b, -1), mask1.reshape(b, -1)
+      t0, t1 = self.transform(fc0, fc1, flat0, flat1)
+
+      sim = self.coarse_matching(t0, t1, flat0, flat1)
+      self.sow('intermediates', 'sim_matrix', sim)
+      mc = c.match_coarse
+      cand = cm.select_candidates(cm.axis_stats(sim, 2), cm.axis_stats(sim, 1), mc.thr,
+                                  mc.border_rm, w0c, w1c, cm.valid_extent(mask0),
+                                  cm.valid_extent(mask1))
+      coarse = cm.keep_top_k(*cand, k)
+
+      b_ids = jnp.repeat(jnp.arange(b, dtype=jnp.int32), k)
+      maps = lambda t, fc: t.reshape(fc.shape)
+      fine_f0, fine_f1 = self.fine_process(
+          (maps(t0, fc0), fc0, fm0, ff0), (maps(t1, fc1), fc1, fm1, ff1),
+          b_ids, coarse.i_ids.reshape(-1), coarse.j_ids.reshape(-1), (w0c, w1c))
+      self.sow('intermediates', 'win_f0_out', fine_f0)
+      self.sow('intermediates', 'win_f1_out', fine_f1)
+      fine = self.fine_matching(fine_f0, fine_f1, coarse.valid.reshape(-1))
+      fine = jax.tree.map(lambda a: a.reshape((b, k) + a.shape[1:]), fine)
+
+    # Coordinates as the official code: the image0 ratios serve both images.
+    scale_c = image0.shape[1] / h0c
+    scale_f_c = ff0.shape[1] // h0c
+    scale_i_f = image0.shape[1] / ff0.shape[1]
+    half = c.fine_window_size // 2
+    ones = jnp.ones((b, 2), jnp.float32)
+    s0 = (ones if scale0 is None else scale0)[:, None, :]
+    s1 = (ones if scale1 is None else scale1)[:, None, :]
+    xy0, xy1 = cm.cell_to_xy(coarse.i_ids, w0c), cm.cell_to_xy(coarse.j_ids, w1c)
+    kp0 = (fine.offset0 + xy0 * scale_f_c - half) * scale_i_f * s0
+    kp1 = (fine.offset1 + xy1 * scale_f_c - half) * scale_i_f * s1
+    valid = coarse.valid & fine.keep
+    return XoFTROutput(
+        keypoints0=jnp.where(valid[..., None], kp0, 0.0),
+        keypoints1=jnp.where(valid[..., None], kp1, 0.0),
+        confidence=jnp.where(valid, fine.confidence, 0.0), valid=valid,
+        keypoints0_c=xy0 * scale_c * s0, keypoints1_c=xy1 * scale_c * s1,
+        coarse=coarse, fine=fine)
+
+
+def build(config: ml_collections.ConfigDict) -> XoFTR:
+  """The model for a full config (`configs/*.py`), or for its `model` node."""
+  model_cfg = config.model if 'model' in config else config
+  return XoFTR(ml_collections.FrozenConfigDict(model_cfg))
