@@ -182,3 +182,9 @@ def build(config: ml_collections.ConfigDict) -> XoFTR:
   """The model for a full config (`configs/*.py`), or for its `model` node."""
   model_cfg = config.model if 'model' in config else config
   return XoFTR(ml_collections.FrozenConfigDict(model_cfg))
+
+
+def variable_shapes(net: XoFTR) -> dict:
+  """Shapes/dtypes of the model's variables (`jax.ShapeDtypeStruct` tree), no compute."""
+  img = jnp.zeros((1, 64, 64, 1), jnp.float32)
+  return jax.eval_shape(lambda: net.init(jax.random.PRNGKey(0), img, img, max_matches=4))

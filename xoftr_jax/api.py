@@ -1,0 +1,149 @@
+"""Python API: `Matcher.from_checkpoint(path).match(image0, image1)`.
+
+Pre-processing follows the official test code: gray, longer side resized to
+`config.preprocess.resize` (0 or None keeps the native size), both sides then
+floored to a multiple of `config.preprocess.df` (8), `/ 255`. Keypoints come
+back in the ORIGINAL image's pixels, (x, y).
+"""
+from __future__ import annotations
+
+import logging
+import os
+import pathlib
+from typing import Union
+
+import cv2
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from xoftr_jax import checkpoint, config_utils, model as model_lib
+
+log = logging.getLogger(__name__)
+ImageLike = Union[str, os.PathLike, np.ndarray]
+
+WEIGHTS_HELP = (
+    'XoFTR weights are required: the official checkpoints (weights_xoftr_640.ckpt, '
+    'weights_xoftr_840.ckpt) are linked from the official repository OnderT/XoFTR on '
+    'GitHub (README, "Pretrained models weights"); pass the .ckpt or a file converted '
+    'with tools/convert_weights.py.')
+
+
+def load_image(image: ImageLike) -> np.ndarray:
+  """A gray float32 image `[H, W]` in [0, 1] from a path or an array.
+
+  Arrays may be `[H, W]`, `[H, W, 1]` or RGB `[H, W, 3]` (RGB order, as PIL and
+  imageio give them), uint8 (0..255) or float (0..1). Paths are read with
+  OpenCV in gray, like the official code.
+  """
+  if isinstance(image, (str, os.PathLike)):
+    path = pathlib.Path(image)
+    if not path.is_file():
+      raise FileNotFoundError(f'image {path} does not exist')
+    arr = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if arr is None:
+      raise ValueError(f'image {path} could not be read (not an image format OpenCV knows)')
+    return arr.astype(np.float32) / 255.0
+  arr = np.asarray(image)
+  if arr.ndim == 3 and arr.shape[-1] == 1:
+    arr = arr[..., 0]
+  if arr.ndim == 3 and arr.shape[-1] == 3:
+    arr = cv2.cvtColor(arr.astype(np.float32) if arr.dtype != np.uint8 else arr, cv2.COLOR_RGB2GRAY)
+  if arr.ndim != 2:
+    raise ValueError(f'image array must be [H, W], [H, W, 1] or [H, W, 3], got shape {arr.shape}')
+  if arr.dtype == np.uint8:
+    return arr.astype(np.float32) / 255.0
+  if not np.issubdtype(arr.dtype, np.floating):
+    raise ValueError(f'image array must be uint8 or float, got dtype {arr.dtype}')
+  arr = arr.astype(np.float32)
+  if not np.all(np.isfinite(arr)):
+    raise ValueError('image array contains NaN or inf')
+  if arr.min() < 0 or arr.max() > 1:
+    raise ValueError(f'float images must be in [0, 1], got range [{arr.min():.3g}, {arr.max():.3g}]')
+  return arr
+
+
+def resize_for_model(image: np.ndarray, resize: int | None, df: int):
+  """Official test-time resize -> (image `[h, w]`, scale (w / w_new, h / h_new)).
+
+  With `resize` falsy the native size is kept and must already be a multiple of `df`.
+  """
+  h, w = image.shape
+  if not resize:
+    if h % df or w % df:
+      raise ValueError(f'image size {h}x{w} (HxW) is not a multiple of {df}; use a resize '
+                       f'(e.g. 640) or crop/pad it')
+    return image, np.ones(2, np.float32)
+  s = resize / max(h, w)
+  w_new, h_new = int(round(w * s)), int(round(h * s))
+  w_new, h_new = w_new // df * df, h_new // df * df
+  if w_new < 2 * df or h_new < 2 * df:
+    raise ValueError(f'image {h}x{w} is too small or elongated for resize={resize}')
+  out = cv2.resize(image, (w_new, h_new), interpolation=cv2.INTER_LINEAR)
+  return out, np.array([w / w_new, h / h_new], np.float32)
+
+
+def config_for_weights(path) -> ml_collections.ConfigDict:
+  """The config stored in a project `.npz`, else `configs/xoftr_default.py`."""
+  stored = checkpoint.load(path)[1] if pathlib.Path(path).suffix == '.npz' else None
+  return ml_collections.ConfigDict(stored) if stored else config_utils.load_config()
+
+
+class Matcher:
+  """A jit-compiled XoFTR matcher with loaded weights.
+
+  One compilation per distinct pair of input shapes (batch 1).
+  """
+
+  def __init__(self, variables, config: ml_collections.ConfigDict):
+    self.config = config
+    self.net = model_lib.build(config)
+    self.variables = jax.device_put(variables)
+    self._forward = jax.jit(lambda v, a, b, s0, s1: self.net.apply(v, a, b, scale0=s0, scale1=s1))
+
+  @classmethod
+  def from_checkpoint(cls, path, config: ml_collections.ConfigDict | str | None = None) -> 'Matcher':
+    """Loads an official `.ckpt` or a project `.npz`.
+
+    `config`: a ConfigDict, a config name/path, or None (the config stored in a
+    project file, else `configs/xoftr_default.py`).
+    """
+    if path is None:
+      raise ValueError(WEIGHTS_HELP)
+    path = pathlib.Path(path)
+    if not path.is_file():
+      raise FileNotFoundError(f'weights file {path} does not exist. {WEIGHTS_HELP}')
+    if isinstance(config, str):
+      config = config_utils.load_config(config)
+    if config is None:
+      config = config_for_weights(path)
+    net = model_lib.build(config)
+    variables = checkpoint.read_weights(path, model_lib.variable_shapes(net))
+    return cls(variables, config)
+
+  def prepare(self, image: ImageLike):
+    """-> (model input `[1, h, w, 1]`, scale `[1, 2]`, the original gray image)."""
+    gray = load_image(image)
+    resized, scale = resize_for_model(gray, self.config.preprocess.resize, self.config.preprocess.df)
+    return resized[None, :, :, None], scale[None], gray
+
+  def match(self, image0: ImageLike, image1: ImageLike) -> dict[str, np.ndarray]:
+    """Matches two images -> `keypoints0 [N, 2]`, `keypoints1 [N, 2]` (x, y, original
+    pixels), `confidence [N]` (only valid matches), plus `num_overflow` (coarse
+    candidates that did not fit in `max_matches` slots; 0 normally)."""
+    x0, s0, _ = self.prepare(image0)
+    x1, s1, _ = self.prepare(image1)
+    out = self._forward(self.variables, jnp.asarray(x0), jnp.asarray(x1), s0, s1)
+    valid = np.asarray(out.valid[0])
+    overflow = int(out.coarse.num_overflow[0])
+    if overflow:
+      log.warning('%d coarse candidates did not fit in max_matches=%d slots and were dropped '
+                  '(lowest confidence first); raise config.model.match_coarse.max_matches',
+                  overflow, self.config.model.match_coarse.max_matches)
+    return {
+        'keypoints0': np.asarray(out.keypoints0[0])[valid],
+        'keypoints1': np.asarray(out.keypoints1[0])[valid],
+        'confidence': np.asarray(out.confidence[0])[valid],
+        'num_overflow': np.int64(overflow),
+    }

@@ -1,0 +1,59 @@
+"""Loading configs: by name or path, and from the official (lower-cased yacs) config dict."""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import pathlib
+
+import ml_collections
+
+from xoftr_jax.configs import xoftr_default
+
+# Official `xoftr` sub-dicts whose keys map one-to-one onto `config.model`.
+_MODEL_NODES = ('resnet', 'coarse', 'match_coarse', 'fine')
+# Official keys that select behaviour the official code itself switches on
+# elsewhere (inference flags) or that only the official trainer reads.
+_IGNORED = {'inference', 'denser'}
+
+
+def load_config(name_or_path: str = 'xoftr_default') -> ml_collections.ConfigDict:
+  """`get_config()` of `configs/<name>.py` (e.g. 'xoftr_small') or of a config file path."""
+  path = pathlib.Path(name_or_path)
+  if path.suffix == '.py':
+    if not path.is_file():
+      raise FileNotFoundError(f'config file {path} does not exist')
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+  else:
+    try:
+      module = importlib.import_module(f'xoftr_jax.configs.{name_or_path}')
+    except ModuleNotFoundError as e:
+      raise ValueError(f'unknown config {name_or_path!r}: give a name in configs/ '
+                       '(xoftr_default, xoftr_small) or a path to a .py config') from e
+  return module.get_config()
+
+
+def from_official(official: dict) -> ml_collections.ConfigDict:
+  """Our config for an official lower-cased config dict (e.g. `default_config.json`).
+
+  Accepts the full dict (with an 'xoftr' node) or the 'xoftr' node itself.
+  """
+  node = official.get('xoftr', official)
+  config = xoftr_default.get_config()
+  model = config.model
+  if node.get('fine', {}).get('denser', False):
+    raise ValueError("the official fine 'denser' mode is not supported (its default, False, is)")
+  for key in ('resolution', 'fine_window_size', 'medium_window_size', 'pretrain_patch_size'):
+    if key in node:
+      model[key] = tuple(node[key]) if isinstance(node[key], list) else node[key]
+  for sub in _MODEL_NODES:
+    for key, value in node.get(sub, {}).items():
+      if key in _IGNORED:
+        continue
+      if key not in model[sub]:
+        raise ValueError(f'official config key {sub}.{key} has no counterpart in config.model.{sub}')
+      model[sub][key] = tuple(value) if isinstance(value, list) else value
+  for key, value in node.get('loss', {}).items():
+    config.loss[key] = float(value)
+  return config
