@@ -1,0 +1,113 @@
+"""Image helpers, the batch-format checker and the pretraining normalisation."""
+import cv2
+import numpy as np
+import pytest
+
+from xoftr_jax.data import batch
+from xoftr_jax.data import io
+from xoftr_jax.data import kaist
+
+
+def test_resized_wh_official_rounding():
+  assert io.resized_wh(1000, 600, 640, 8) == (640, 384)
+  assert io.resized_wh(190, 250, 192, 8) == (144, 192)    # round(145.9) = 146 -> 144
+  assert io.resized_wh(641, 333, None, 8) == (640, 328)
+  assert io.resized_wh(641, 333, None, None) == (641, 333)
+
+
+def test_prepare_gray_pads_bottom_right():
+  gray = np.random.default_rng(0).integers(1, 256, (50, 80), dtype=np.uint8)
+  f = io.prepare_gray(gray, resize=64, df=8, pad=True, coarse_stride=8)
+  assert f['image'].shape == (64, 64) and f['image'].dtype == np.float32
+  assert f['pixel_mask'][:40].all() and not f['pixel_mask'][40:].any()
+  assert f['mask'].shape == (8, 8) and f['mask'][:5].all() and not f['mask'][5:].any()
+  np.testing.assert_array_equal(f['scale'], np.float32([80 / 64, 50 / 40]))
+  resized = cv2.resize(gray, (64, 40))
+  np.testing.assert_array_equal(f['image'][:40], resized.astype(np.float32) / 255)
+  assert not f['image'][40:].any()
+  unpadded = io.prepare_gray(gray, resize=64, df=8, pad=False, coarse_stride=8)
+  assert unpadded['image'].shape == (40, 64) and unpadded['mask'].shape == (5, 8)
+  assert unpadded['pixel_mask'].all() and unpadded['mask'].all()
+
+
+def test_prepare_gray_rejects_bad_input():
+  with pytest.raises(ValueError, match='uint8'):
+    io.prepare_gray(np.zeros((8, 8), np.float32), resize=8, df=8, pad=True, coarse_stride=8)
+  with pytest.raises(ValueError, match='cannot pad'):
+    io.pad_bottom_right(np.zeros((5, 9)), 8)
+  with pytest.raises(FileNotFoundError, match='nowhere.png'):
+    io.read_image('/nowhere.png')
+
+
+def test_pretrain_normalisation_matches_fixture(fixtures_dir):
+  with np.load(fixtures_dir / 'pretrain_step.npz') as f:
+    ref = dict(f)
+  for i in (0, 1):
+    for b in range(ref[f'image{i}'].shape[0]):
+      valid = ref[f'full_mask{i}'][b]
+      h, w = valid.any(1).sum(), valid.any(0).sum()
+      image = ref[f'image{i}'][b, 0][:h, :w]
+      np.testing.assert_array_equal(image.mean(), ref[f'image{i}_mean'][b].ravel()[0])
+      np.testing.assert_array_equal(image.std(), ref[f'image{i}_std'][b].ravel()[0])
+      expected = ref[f'image{i}_norm'][b, 0]
+      np.testing.assert_array_equal(
+          io.pad_bottom_right(io.normalize_image(image), valid.shape[0]), expected)
+      np.testing.assert_array_equal(ref[f'mask{i}'][b], valid[::8, ::8])
+
+
+def test_mim_mask_counts_match_fixture(fixtures_dir):
+  with np.load(fixtures_dir / 'pretrain_step.npz') as f:
+    ref = dict(f)
+  size = ref['image0'].shape[-1]
+  patch = int(ref['cfg_pretrain_patch_size'])
+  margins = tuple(ref['cfg_pretrain_mae_margins'])
+  side = size // patch
+  bottom_rows = int(margins[1] * side)
+  for seed in range(5):
+    ours = kaist.mim_mask(size, patch, float(ref['cfg_pretrain_mask_ratio']), margins,
+                          np.random.default_rng(seed))
+    assert ours.shape == ref['mae_mask0'].shape[1:] and ours.dtype == np.float32
+    for official in (ref['mae_mask0'], ref['mae_mask1']):
+      for m in official:
+        assert ours.sum() == m.sum()
+        if bottom_rows:
+          assert not m.reshape(side, side)[-bottom_rows:].any()
+          assert not ours.reshape(side, side)[-bottom_rows:].any()
+
+
+def test_mim_mask_official_640_setting():
+  m = kaist.mim_mask(640, 64, 0.5, (0, 0.4, 0, 0), np.random.default_rng(0)).reshape(10, 10)
+  assert m.sum() == 30 and not m[6:].any()   # keep int(100 * (1 - 0.5 * 0.6)) = 70
+  m = kaist.mim_mask(256, 64, 0.5, (0.25, 0, 0.25, 0.25), np.random.default_rng(1)).reshape(4, 4)
+  assert not m[0].any() and not m[:, 0].any() and not m[:, 3].any()
+
+
+def _example():
+  pixel_mask = np.zeros((16, 16), bool)
+  pixel_mask[:16, :8] = True
+  image = np.where(pixel_mask, 0.5, 0).astype(np.float32)
+  return {'image0': image, 'image1': image.copy(), 'pixel_mask0': pixel_mask,
+          'pixel_mask1': pixel_mask.copy(), 'mask0': pixel_mask[::8, ::8].copy(),
+          'mask1': pixel_mask[::8, ::8].copy(), 'scale0': np.ones(2, np.float32),
+          'scale1': np.ones(2, np.float32), 'warp_kind': np.int32(1),
+          'H_0to1': np.eye(3, dtype=np.float32), 'pair_id': 'a/b/c|d'}
+
+
+def test_check_example_names_the_problem():
+  batch.check_example(_example())
+  for key, value, match in [('H_0to1', np.eye(3), 'H_0to1: dtype float64'),
+                            ('mask1', np.ones((2, 2), bool), 'mask1'),
+                            ('scale0', np.ones(3, np.float32), 'scale0: shape'),
+                            ('warp_kind', np.int32(3), 'warp_kind')]:
+    bad = _example()
+    bad[key] = value
+    with pytest.raises(ValueError, match=match):
+      batch.check_example(bad)
+  bad = _example()
+  bad['image0'][0, 12] = 0.3
+  with pytest.raises(ValueError, match='not zero where pixel_mask0'):
+    batch.check_example(bad)
+  bad = _example()
+  bad['warp_kind'] = np.int32(0)
+  with pytest.raises(ValueError, match=r"misses \['K0', 'K1', 'T_0to1', 'T_1to0'\]"):
+    batch.check_example(bad)

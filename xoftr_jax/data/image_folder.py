@@ -1,0 +1,67 @@
+"""Any folder of visible images: homography pairs with one pseudo-thermal view.
+
+Every image under `root` (recursively, sorted) gives one pair: the visible
+image and its copy, one of them (chosen at random, as the official
+`random_switch`) passed through the pseudo-thermal augmentation, and the copy
+(image1) warped by a random homography returned as `H_0to1`. The augmentation
+runs before the warp so the black warp border stays black. For users without
+depth or poses.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from xoftr_jax.data import augment as augment_lib
+from xoftr_jax.data import io
+from xoftr_jax.data import pairs
+from xoftr_jax.data import sources
+
+
+def find_images(root: str) -> list[str]:
+  """Sorted paths of all images under `root` (recursive)."""
+  found = sorted(os.path.join(folder, f) for folder, _, files in os.walk(root) for f in files
+                 if f.lower().endswith(pairs.IMAGE_EXTENSIONS))
+  if not found:
+    raise ValueError(f'no images ({", ".join(pairs.IMAGE_EXTENSIONS)}) under {root!r}')
+  return found
+
+
+class ImageFolder(sources.Source):
+  """Single visible images -> (visible, warped pseudo-thermal) pairs or the reverse."""
+
+  name = 'ImageFolder'
+
+  def __init__(self, root: str, augment: str | None = 'pseudo_thermal',
+               resize: int | None = 640, df: int | None = 8, pad: bool = True,
+               scale_range=(0.8, 1.2), perspective_range=(-0.15, 0.15),
+               rotation_range_deg=(-15.0, 15.0), coarse_stride: int = 8, name: str | None = None):
+    if augment not in (None, 'pseudo_thermal'):
+      raise ValueError(f"ImageFolder augment must be None or 'pseudo_thermal', got {augment!r}")
+    self.root = root
+    self.name = name or os.path.basename(os.path.normpath(root))
+    self.augment = augment
+    self.options = sources.ImageOptions(resize, df, pad, coarse_stride)
+    self.ranges = sources.homography_ranges(scale_range, perspective_range, rotation_range_deg)
+    self.paths = find_images(root)
+
+  def __len__(self) -> int:
+    return len(self.paths)
+
+  @property
+  def signature(self) -> sources.Signature:
+    return sources.Signature(sources.WARP_HOMOGRAPHY, image_size=self.options.image_size)
+
+  def load(self, index: int, rng: np.random.Generator) -> dict:
+    path = self.paths[self._check_index(index)]
+    rgb = io.read_image(path, color=True)
+    grays = [io.rgb_to_gray(rgb)] * 2
+    if self.augment is not None:
+      thermal_side = int(rng.integers(2))
+      grays[thermal_side] = augment_lib.pseudo_thermal(rgb, rng)
+    example = sources.homography_example(*grays, rng, self.ranges, self.options)
+    name = os.path.relpath(path, self.root)
+    example.update(pair_id=sources.make_pair_id(self.name, 'single', name, name),
+                   dataset_name=self.name)
+    return example

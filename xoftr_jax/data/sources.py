@@ -1,0 +1,184 @@
+"""Random-access sources: the common interface, concatenation, shared builders.
+
+A source is a random-access collection of examples in the batch format (see
+`xoftr_jax.data`). `load(index, rng)` builds example `index`; every random
+choice (augmentation, homography, MIM masks, image order) comes from `rng`, a
+`numpy.random.Generator` that the pipeline seeds from (seed, epoch, position),
+so an example does not depend on which worker builds it.
+"""
+from __future__ import annotations
+
+import abc
+import dataclasses
+import os
+from typing import Sequence
+
+import numpy as np
+import tqdm
+
+from xoftr_jax import homography
+from xoftr_jax.data import batch
+from xoftr_jax.data import io
+
+WARP_DEPTH = batch.WARP_DEPTH
+WARP_HOMOGRAPHY = batch.WARP_HOMOGRAPHY
+
+
+@dataclasses.dataclass(frozen=True)
+class Signature:
+  """What a source's examples hold; only sources with equal signatures batch together."""
+  warp_kind: int
+  mim: bool = False
+  # Static `[H, W]` of both images when padded to a square, else None.
+  image_size: tuple[int, int] | None = None
+
+
+class Source(abc.ABC):
+  """A random-access dataset of example pairs."""
+
+  name: str = 'source'
+
+  @abc.abstractmethod
+  def __len__(self) -> int:
+    ...
+
+  @property
+  @abc.abstractmethod
+  def signature(self) -> Signature:
+    ...
+
+  @property
+  def subset_sizes(self) -> tuple[int, ...]:
+    """Sizes of the consecutive subsets (scenes) for scene-balanced sampling."""
+    return (len(self),)
+
+  @abc.abstractmethod
+  def load(self, index: int, rng: np.random.Generator) -> dict:
+    """Example `index` as a dict of numpy arrays (and the `pair_id` str)."""
+
+  def _check_index(self, index: int) -> int:
+    index = int(index)
+    if not 0 <= index < len(self):
+      raise IndexError(f'{self.name}: index {index} out of range [0, {len(self)})')
+    return index
+
+
+class ConcatSource(Source):
+  """Several sources one after the other (their subsets kept apart)."""
+
+  def __init__(self, sources: Sequence[Source]):
+    if not sources:
+      raise ValueError('ConcatSource needs at least one source')
+    signatures = {s.signature for s in sources}
+    if len(signatures) > 1:
+      listing = ', '.join(f'{s.name}: {s.signature}' for s in sources)
+      raise ValueError(f'sources with different example formats cannot share a loader: {listing}')
+    for s in sources:
+      if not len(s):
+        raise ValueError(f'source {s.name!r} is empty')
+    self.sources = tuple(sources)
+    self.name = '+'.join(s.name for s in sources)
+    self._offsets = np.cumsum([0] + [len(s) for s in sources])
+
+  def __len__(self) -> int:
+    return int(self._offsets[-1])
+
+  @property
+  def signature(self) -> Signature:
+    return self.sources[0].signature
+
+  @property
+  def subset_sizes(self) -> tuple[int, ...]:
+    return tuple(n for s in self.sources for n in s.subset_sizes)
+
+  def load(self, index: int, rng: np.random.Generator) -> dict:
+    index = self._check_index(index)
+    k = int(np.searchsorted(self._offsets, index, side='right') - 1)
+    return self.sources[k].load(index - int(self._offsets[k]), rng)
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageOptions:
+  """How both images of a pair are resized / padded (the official loader knobs)."""
+  resize: int | None = 640
+  df: int | None = 8
+  pad: bool = True
+  coarse_stride: int = 8
+
+  def __post_init__(self):
+    if self.pad and self.resize is None:
+      raise ValueError('pad=True needs a resize (the square size would vary per image)')
+
+  @property
+  def image_size(self) -> tuple[int, int] | None:
+    """The static padded `[H, W]`, or None without padding."""
+    if not self.pad:
+      return None
+    side = io.resized_wh(self.resize, self.resize, self.resize, self.df)[0]
+    return (side, side)
+
+  def prepare(self, gray: np.ndarray, with_norm: bool = False) -> dict[str, np.ndarray]:
+    return io.prepare_gray(gray, resize=self.resize, df=self.df, pad=self.pad,
+                           coarse_stride=self.coarse_stride, with_norm=with_norm)
+
+
+def read_scene_list(list_path: str) -> list[str]:
+  """Scene names from an official list file: the first word of each line."""
+  with open(list_path) as f:
+    names = [line.split()[0] for line in f if line.strip()]
+  if not names:
+    raise ValueError(f'scene list {list_path} is empty')
+  return names
+
+
+def load_scene_infos(npz_root: str, list_path: str | None, scenes: Sequence[str] | None,
+                     keys: Sequence[str], desc: str) -> list[tuple[str, dict]]:
+  """(scene id, {key: array}) of every listed scene_info npz (`.npz` appended if absent).
+
+  The scenes come from exactly one of `list_path` (an official list file) or
+  `scenes` (names).
+  """
+  if (list_path is None) == (scenes is None):
+    raise ValueError(f'{desc}: give exactly one of list_path / scenes')
+  names = read_scene_list(list_path) if scenes is None else list(scenes)
+  infos = []
+  for name in tqdm.tqdm(names, desc=desc, disable=len(names) < 20):
+    npz_name = name if name.endswith('.npz') else f'{name}.npz'
+    path = os.path.join(npz_root, npz_name)
+    with np.load(path, allow_pickle=True) as npz:
+      missing = set(keys) - set(npz.files)
+      if missing:
+        raise KeyError(f'{path}: missing scene_info keys {sorted(missing)}')
+      infos.append((os.path.splitext(npz_name)[0], {k: npz[k] for k in keys}))
+  return infos
+
+
+def make_pair_id(dataset: str, scene: str, name0: str, name1: str) -> str:
+  """`dataset/scene/name0|name1`: a readable, unique pair identifier."""
+  return f'{dataset}/{scene}/{name0}|{name1}'
+
+
+def homography_ranges(scale=(0.8, 1.2), perspective=(-0.15, 0.15),
+                      rotation_deg=(-15.0, 15.0)) -> homography.HomographyRanges:
+  """`HomographyRanges` from config tuples (the paper's ranges by default)."""
+  return homography.HomographyRanges(scale=tuple(scale), perspective=tuple(perspective),
+                                     rotation_deg=tuple(rotation_deg))
+
+
+def homography_example(gray0: np.ndarray, gray1: np.ndarray, rng: np.random.Generator,
+                       ranges: homography.HomographyRanges, options: ImageOptions) -> dict:
+  """Warps `gray1` (aligned with `gray0`) by a random homography into image1.
+
+  `H_0to1` maps original-resolution (x, y) of image0 to original-resolution
+  (x, y) of image1. The black border that the warp leaves in image1 is not
+  masked: `mask1` marks padding only, as the model expects (bottom-right
+  rectangles), and no ground-truth correspondence lands there.
+  """
+  if gray0.shape != gray1.shape:
+    raise ValueError(f'aligned images differ in size: {gray0.shape} vs {gray1.shape}')
+  h, w = gray1.shape
+  h_0to1 = homography.sample_homography(rng, w, h, ranges)
+  warped, _ = homography.warp_image(gray1, h_0to1, w, h)
+  example = io.pair_fields(options.prepare(gray0), options.prepare(warped))
+  example.update(H_0to1=h_0to1.astype(np.float32), warp_kind=np.int32(WARP_HOMOGRAPHY))
+  return example
