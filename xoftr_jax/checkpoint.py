@@ -182,6 +182,11 @@ def _to_flax_layout(value: np.ndarray, want: tuple[int, ...]) -> np.ndarray:
   return value
 
 
+def _listing(items, limit=12) -> str:
+  more = f' ... and {len(items) - limit} more' if len(items) > limit else ''
+  return '; '.join(items[:limit]) + more
+
+
 def from_torch_state_dict(state: Mapping[str, np.ndarray], template: Mapping[str, Any],
                           source: str = 'checkpoint') -> dict:
   """Flax variables shaped like `template` (e.g. `jax.eval_shape(model.init, ...)`).
@@ -202,13 +207,11 @@ def from_torch_state_dict(state: Mapping[str, np.ndarray], template: Mapping[str
       continue
     out[(collection, *path)] = value.astype(spec.dtype)
   unexpected = sorted(k for k in state if k not in used and not IGNORED_KEYS.match(k))
-  problems = []
-  if missing:
-    problems.append(f'missing keys ({len(missing)}): ' + ', '.join(missing))
-  if unexpected:
-    problems.append(f'unexpected keys ({len(unexpected)}): ' + ', '.join(unexpected))
-  if mismatched:
-    problems.append(f'shape mismatches ({len(mismatched)}): ' + '; '.join(mismatched))
+  problems = [f'{what} ({len(items)}): ' + _listing(items)
+              for what, items in (('missing keys', missing), ('unexpected keys', unexpected),
+                                  ('shape mismatches', mismatched)) if items]
+  if any(k.startswith('mask_token') for k in unexpected):
+    problems.append('the mask_token_* keys mean this is an XoFTR_Pretrain (MIM) checkpoint')
   if problems:
     raise CheckpointError(
         f'{source} does not fit this model configuration (is it another architecture or '
@@ -255,8 +258,9 @@ def check_against(variables: Mapping[str, Any], template: Mapping[str, Any], sou
                 for k, s in want.items() if k in have and tuple(have[k].shape) != tuple(s.shape)]
   if missing or unexpected or mismatched:
     raise CheckpointError(
-        f'{source} does not fit this model configuration:\n  missing: {missing}\n  '
-        f'unexpected: {unexpected}\n  shape mismatches: {mismatched}')
+        f'{source} does not fit this model configuration:\n  missing ({len(missing)}): '
+        f'{_listing(missing)}\n  unexpected ({len(unexpected)}): {_listing(unexpected)}\n  '
+        f'shape mismatches ({len(mismatched)}): {_listing(mismatched)}')
   return traverse_util.unflatten_dict({k: np.asarray(v).astype(want[k].dtype) for k, v in have.items()})
 
 

@@ -7,6 +7,7 @@ sown into the `'intermediates'` collection (free unless requested with
 `mutable=['intermediates']`), which the parity tests compare with the official
 model's.
 """
+import functools
 from typing import Any, Optional
 
 import flax.linen as nn
@@ -184,7 +185,16 @@ def build(config: ml_collections.ConfigDict) -> XoFTR:
   return XoFTR(ml_collections.FrozenConfigDict(model_cfg))
 
 
+def _init(net: XoFTR, rng: jax.Array) -> dict:
+  img = jnp.zeros((1, 64, 64, 1), jnp.float32)   # parameter shapes do not depend on it
+  return net.init(rng, img, img, max_matches=4)
+
+
 def variable_shapes(net: XoFTR) -> dict:
   """Shapes/dtypes of the model's variables (`jax.ShapeDtypeStruct` tree), no compute."""
-  img = jnp.zeros((1, 64, 64, 1), jnp.float32)
-  return jax.eval_shape(lambda: net.init(jax.random.PRNGKey(0), img, img, max_matches=4))
+  return jax.eval_shape(functools.partial(_init, net), jax.random.PRNGKey(0))
+
+
+def init_variables(net: XoFTR, rng: jax.Array) -> dict:
+  """Freshly initialised variables (`params`, `batch_stats`), jit-compiled."""
+  return jax.jit(_init, static_argnums=0)(net, rng)

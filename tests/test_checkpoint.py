@@ -1,0 +1,167 @@
+"""Reading official checkpoints without torch, key mapping errors, and the project's own format."""
+import io
+import os
+import pickle
+import sys
+import types
+import zipfile
+from collections import OrderedDict
+
+import jax
+import numpy as np
+import pytest
+
+from xoftr_jax import checkpoint, config_utils, model as model_lib
+
+
+def _torch_zip(path, obj, storages):
+  """Writes `obj` as torch's zip format, without torch: a fake `torch` module provides the globals."""
+  fake = types.ModuleType('torch')
+  fake_utils = types.ModuleType('torch._utils')
+
+  class FloatStorage:  # only its qualified name matters
+    pass
+
+  def _rebuild_tensor_v2(*args):
+    raise AssertionError('never called while writing')
+
+  FloatStorage.__module__, _rebuild_tensor_v2.__module__ = 'torch', 'torch._utils'
+  FloatStorage.__qualname__, _rebuild_tensor_v2.__qualname__ = 'FloatStorage', '_rebuild_tensor_v2'
+  fake.FloatStorage, fake_utils._rebuild_tensor_v2, fake._utils = FloatStorage, _rebuild_tensor_v2, fake_utils
+
+  class Tensor:
+    def __init__(self, key, offset, shape, stride):
+      self.args = (('storage', key), offset, shape, stride, False, OrderedDict())
+
+    def __reduce__(self):
+      return _rebuild_tensor_v2, self.args
+
+  class Pickler(pickle.Pickler):
+    def persistent_id(self, o):
+      if isinstance(o, tuple) and len(o) == 2 and o[0] == 'storage':
+        return ('storage', FloatStorage, o[1], 'cpu', storages[o[1]].size)
+      return None
+
+  saved = {k: sys.modules.get(k) for k in ('torch', 'torch._utils')}
+  sys.modules['torch'], sys.modules['torch._utils'] = fake, fake_utils
+  try:
+    buf = io.BytesIO()
+    Pickler(buf, protocol=2).dump(obj(Tensor))
+  finally:
+    for k, v in saved.items():
+      if v is None:
+        sys.modules.pop(k, None)
+      else:
+        sys.modules[k] = v
+  with zipfile.ZipFile(path, 'w') as zf:
+    zf.writestr('archive/data.pkl', buf.getvalue())
+    for key, arr in storages.items():
+      zf.writestr(f'archive/data/{key}', np.asarray(arr, np.float32).tobytes())
+
+
+def test_reads_strided_views_of_shared_storages_in_a_bare_state_dict(tmp_path):
+  base = np.arange(24, dtype=np.float32)
+  path = tmp_path / 'bare.pth'
+  _torch_zip(path, lambda T: OrderedDict([
+      ('a', T('0', 0, (2, 3), (3, 1))),          # contiguous
+      ('b', T('0', 6, (3, 2), (1, 3))),          # transposed view at an offset
+      ('c', T('1', 0, (), ())),                  # scalar
+  ]), {'0': base, '1': np.array([7.0])})
+  sd = checkpoint.read_torch_state_dict(path)
+  np.testing.assert_array_equal(sd['a'], base[:6].reshape(2, 3))
+  np.testing.assert_array_equal(sd['b'], base[6:12].reshape(2, 3).T)
+  assert sd['c'].shape == () and sd['c'] == 7.0
+
+
+class _Evil:
+  def __reduce__(self):
+    return os.system, ('touch pwned_by_checkpoint',)
+
+
+def test_refuses_code_in_the_pickle(tmp_path, monkeypatch):
+  monkeypatch.chdir(tmp_path)
+  path = tmp_path / 'evil.ckpt'
+  with zipfile.ZipFile(path, 'w') as zf:
+    zf.writestr('archive/data.pkl', pickle.dumps({'state_dict': {'x': _Evil()}}, protocol=2))
+  with pytest.raises(checkpoint.CheckpointError, match='refusing to unpickle the global .*system'):
+    checkpoint.read_torch_state_dict(path)
+  assert not (tmp_path / 'pwned_by_checkpoint').exists()
+
+
+def test_unreadable_files(tmp_path):
+  with pytest.raises(checkpoint.CheckpointError, match='does not exist'):
+    checkpoint.read_torch_state_dict(tmp_path / 'missing.ckpt')
+  (tmp_path / 'legacy.ckpt').write_bytes(b'\x80\x02not a zip')
+  with pytest.raises(checkpoint.CheckpointError, match='not a torch zip archive'):
+    checkpoint.read_torch_state_dict(tmp_path / 'legacy.ckpt')
+  (tmp_path / 'bad.npz').write_bytes(b'garbage')
+  with pytest.raises(checkpoint.CheckpointError, match='not a readable'):
+    checkpoint.load(tmp_path / 'bad.npz')
+
+
+@pytest.fixture(scope='module')
+def small(fixtures_dir):
+  net = model_lib.build(config_utils.load_config('xoftr_small'))
+  state = checkpoint.read_torch_state_dict(fixtures_dir / 'xoftr_small_random.ckpt')
+  return net, model_lib.variable_shapes(net), state
+
+
+def test_official_layouts(small):
+  _, template, state = small
+  v = checkpoint.from_torch_state_dict(state, template)
+  p = v['params']
+  np.testing.assert_array_equal(p['backbone']['conv1']['kernel'],
+                                state['backbone.conv1.weight'].transpose(2, 3, 1, 0))
+  np.testing.assert_array_equal(p['fine_process']['conv_merge_1']['kernel'][:, :, 0, :],
+                                state['fine_process.conv_merge.1.weight'][:, 0].transpose(1, 2, 0))
+  np.testing.assert_array_equal(p['fine_process']['out_conv_m']['kernel'],
+                                state['fine_process.out_conv_m.weight'][:, :, 0, 0].T)
+  np.testing.assert_array_equal(p['loftr_coarse']['layers_3']['mlp_2']['kernel'],
+                                state['loftr_coarse.layers.3.mlp.2.weight'].T)
+  np.testing.assert_array_equal(v['batch_stats']['fine_process']['conv_merge_2']['var'],
+                                state['fine_process.conv_merge.2.running_var'])
+  # Every checkpoint key is used except the two never-used temperatures.
+  n_leaves = len(jax.tree.leaves(v))
+  assert n_leaves == len([k for k in state if not checkpoint.IGNORED_KEYS.match(k)])
+
+
+def test_missing_unexpected_and_mismatched_keys_are_listed(small):
+  _, template, state = small
+  broken = dict(state)
+  del broken['fine_matching.fine_proj.weight']
+  broken['backbone.extra.weight'] = np.zeros(3, np.float32)
+  broken['coarse_matching.final_proj.bias'] = np.zeros(5, np.float32)
+  with pytest.raises(checkpoint.CheckpointError) as err:
+    checkpoint.from_torch_state_dict(broken, template, 'broken.ckpt')
+  msg = str(err.value)
+  assert 'missing keys (1): fine_matching.fine_proj.weight' in msg
+  assert 'unexpected keys (1): backbone.extra.weight' in msg
+  assert 'coarse_matching.final_proj.bias: checkpoint (5,)' in msg
+
+
+def test_other_architecture_is_named(fixtures_dir, small):
+  _, template, _ = small
+  with pytest.raises(checkpoint.CheckpointError, match='XoFTR_Pretrain'):
+    checkpoint.read_weights(fixtures_dir / 'xoftr_small_pretrain_random.ckpt', template)
+  default = model_lib.variable_shapes(model_lib.build(config_utils.load_config('xoftr_default')))
+  with pytest.raises(checkpoint.CheckpointError, match='shape mismatches'):
+    checkpoint.read_weights(fixtures_dir / 'xoftr_small_random.ckpt', default)
+
+
+def test_own_format_round_trip_and_convert_tool(fixtures_dir, small, tmp_path):
+  import importlib.util, pathlib
+  _, template, state = small
+  v = checkpoint.from_torch_state_dict(state, template)
+  tool = pathlib.Path(__file__).resolve().parents[1] / 'tools' / 'convert_weights.py'
+  spec = importlib.util.spec_from_file_location('convert_weights', tool)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  out = tmp_path / 'small.npz'
+  assert mod.main([str(fixtures_dir / 'xoftr_small_random.ckpt'), str(out), '--config', 'xoftr_small']) == 0
+  loaded, cfg = checkpoint.load(out)
+  assert cfg['model']['resnet']['initial_dim'] == 32
+  for a, b in zip(jax.tree.leaves(v), jax.tree.leaves(checkpoint.read_weights(out, template))):
+    np.testing.assert_array_equal(a, b)
+  assert mod.main([str(fixtures_dir / 'xoftr_small_random.ckpt'), str(tmp_path / 'x.npz')]) == 1
+  with np.load(out) as z:
+    assert not any(z[k].dtype == object for k in z.files)   # no pickled objects
