@@ -1,0 +1,149 @@
+"""Benchmark pictures with OpenCV: match pictures and cumulative-error (AUC) curves.
+
+Match pictures follow the paper's figures: green = correct match (epipolar
+error < 5e-4 for pose, reprojection error under the ground-truth homography
+< the RANSAC threshold for homography), red = wrong. OpenCV only (no
+matplotlib), so the benchmarks need no plotting dependency.
+"""
+from __future__ import annotations
+
+import pathlib
+from collections.abc import Mapping, Sequence
+
+import cv2
+import numpy as np
+
+from xoftr_jax import homography
+from xoftr_jax.evaluation import metrics
+
+GREEN, RED = (40, 200, 40), (40, 40, 230)  # BGR.
+# Distinct BGR colours for the curves (tab10-like).
+PALETTE = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214),
+           (189, 103, 148), (75, 86, 140), (194, 119, 227), (127, 127, 127),
+           (34, 189, 188), (207, 190, 23)]
+
+
+def _bgr(image: np.ndarray) -> np.ndarray:
+  """uint8 BGR copy of a uint8 gray `[H, W]` or RGB `[H, W, 3]` image."""
+  return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR if image.ndim == 2 else cv2.COLOR_RGB2BGR)
+
+
+def _put_lines(canvas: np.ndarray, lines: Sequence[str], origin=(8, 22),
+               scale: float = 0.55) -> None:
+  """White text with a black outline, one entry per line, top-left first."""
+  x, y = origin
+  for line in lines:
+    for colour, thickness in (((0, 0, 0), 3), ((255, 255, 255), 1)):
+      cv2.putText(canvas, line, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour,
+                  thickness, cv2.LINE_AA)
+    y += int(26 * scale / 0.55)
+
+
+def draw_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
+                 kpts1: np.ndarray, correct: np.ndarray,
+                 text: Sequence[str] = ()) -> np.ndarray:
+  """Side-by-side BGR picture `[max(H0, H1), W0 + 10 + W1, 3]`.
+
+  kpts0, kpts1: `[N, 2]` (x, y) in the given images; correct: `[N]` bool
+  (green / red lines).
+  """
+  a, b = _bgr(image0), _bgr(image1)
+  gap = 10
+  canvas = np.full((max(a.shape[0], b.shape[0]), a.shape[1] + gap + b.shape[1], 3),
+                   255, np.uint8)
+  canvas[:a.shape[0], :a.shape[1]] = a
+  canvas[:b.shape[0], a.shape[1] + gap:] = b
+  shift = np.array([a.shape[1] + gap, 0.0])
+  # Wrong matches first, so that correct ones stay visible on top.
+  for n in np.argsort(np.asarray(correct, bool), kind='stable'):
+    colour = GREEN if correct[n] else RED
+    p0 = tuple(int(round(v)) for v in kpts0[n])
+    p1 = tuple(int(round(v)) for v in kpts1[n] + shift)
+    cv2.line(canvas, p0, p1, colour, 1, cv2.LINE_AA)
+    cv2.circle(canvas, p0, 2, colour, -1, cv2.LINE_AA)
+    cv2.circle(canvas, p1, 2, colour, -1, cv2.LINE_AA)
+  _put_lines(canvas, text)
+  return canvas
+
+
+def _write(path: str | pathlib.Path, image: np.ndarray) -> None:
+  if not cv2.imwrite(str(path), image):
+    raise OSError(f'could not write the picture {path}')
+
+
+def save_homography_figure(path, sample, h_gt: np.ndarray, method: str,
+                           thr: float) -> None:
+  """Picture of a `homography_benchmark.Sample`: all matches, green = within `thr` px."""
+  kpts0, kpts1 = sample.matches['keypoints0'], sample.matches['keypoints1']
+  if len(kpts0):
+    correct = np.linalg.norm(homography.apply(h_gt, kpts0) - kpts1, axis=1) < thr
+  else:
+    correct = np.zeros(0, bool)
+  text = [method, f'matches {sample.num_matches}  inliers {sample.num_inliers}  '
+          f'correct {int(correct.sum())}', f'corner error {sample.corner_error:.2f} px']
+  _write(path, draw_matches(sample.image0, sample.image1, kpts0, kpts1, correct, text))
+
+
+def save_pose_figure(path, image0: np.ndarray, image1: np.ndarray,
+                     kpts0: np.ndarray, kpts1: np.ndarray, epi_errs: np.ndarray,
+                     inliers: np.ndarray, thr: float, text: Sequence[str]) -> None:
+  """Pose picture as in the paper: RANSAC inliers only, green = epipolar error < thr."""
+  inliers = np.asarray(inliers, bool)
+  correct = np.asarray(epi_errs)[inliers] < thr
+  lines = list(text) + [f'inliers {int(inliers.sum())}/{len(inliers)}  '
+                        f'correct {int(correct.sum())} (epi < {thr:.0e})']
+  _write(path, draw_matches(image0, image1, kpts0[inliers], kpts1[inliers], correct, lines))
+
+
+def draw_auc_curves(errors: Mapping[str, np.ndarray], thresholds: Sequence[float],
+                    unit: str, title: str, size=(720, 480)) -> np.ndarray:
+  """Cumulative error curves (fraction of samples with error <= x), BGR image.
+
+  errors: method -> `[N]` errors (inf = failure). The x axis runs from 0 to
+  the largest threshold, which are marked; the legend gives the AUCs.
+  """
+  width, height = size
+  left, right, top, bottom = 60, 20, 40, 50
+  canvas = np.full((height, width, 3), 255, np.uint8)
+  x_max = float(max(thresholds))
+  plot_w, plot_h = width - left - right, height - top - bottom
+
+  def to_px(x, y):
+    return (int(round(left + x / x_max * plot_w)), int(round(top + (1 - y) * plot_h)))
+
+  for tick in np.linspace(0, 1, 6):  # Horizontal grid + y labels.
+    cv2.line(canvas, to_px(0, tick), to_px(x_max, tick), (225, 225, 225), 1)
+    cv2.putText(canvas, f'{tick:.1f}', (8, to_px(0, tick)[1] + 4),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
+  for thr in thresholds:  # Threshold markers + x labels.
+    cv2.line(canvas, to_px(thr, 0), to_px(thr, 1), (200, 200, 200), 1)
+    cv2.putText(canvas, f'{thr:g}', (to_px(thr, 0)[0] - 6, to_px(0, 0)[1] + 18),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+  cv2.rectangle(canvas, to_px(0, 1), to_px(x_max, 0), (0, 0, 0), 1)
+  cv2.putText(canvas, f'error ({unit})', (left + plot_w // 2 - 40, height - 10),
+              cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+  cv2.putText(canvas, title, (left, 26), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0),
+              1, cv2.LINE_AA)
+  header = 'AUC@' + '/'.join(f'{t:g}' for t in thresholds) + ' (%)'
+  cv2.putText(canvas, header, (left + 10, top + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+              (0, 0, 0), 1, cv2.LINE_AA)
+  legend_y = top + 36
+  for i, (name, errs) in enumerate(errors.items()):
+    colour = PALETTE[i % len(PALETTE)]
+    errs = np.sort(np.asarray(errs, np.float64))
+    xs = np.linspace(0, x_max, 400)
+    recall = np.searchsorted(errs, xs, side='right') / max(len(errs), 1)
+    points = np.array([to_px(x, y) for x, y in zip(xs, recall)], np.int32)
+    cv2.polylines(canvas, [points], False, colour, 2, cv2.LINE_AA)
+    aucs = metrics.error_auc(errs, thresholds)
+    label = f'{name}: ' + ' / '.join(f'{100 * v:.1f}' for v in aucs.values())
+    cv2.line(canvas, (left + 10, legend_y - 4), (left + 30, legend_y - 4), colour, 2)
+    cv2.putText(canvas, label, (left + 36, legend_y), cv2.FONT_HERSHEY_SIMPLEX,
+                0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    legend_y += 18
+  return canvas
+
+
+def save_auc_curves(path, *args, **kwargs) -> None:
+  """`draw_auc_curves(...)` written to `path`."""
+  _write(path, draw_auc_curves(*args, **kwargs))
