@@ -43,7 +43,8 @@ def test_official_global_draw_order(ref):
   legacy seed-0 stream the core reproduces its seeded output."""
   z_phase, z_freq = np.random.RandomState(0).randn(2)
   params = augment.PseudoThermalParams()
-  np.testing.assert_allclose(np.pi / 2 + z_phase * params.theta_r, ref['seed0_phase'][0], atol=1e-15)
+  np.testing.assert_allclose(np.pi / 2 + z_phase * params.theta_r, ref['seed0_phase'][0],
+                             atol=1e-15)
   np.testing.assert_allclose(params.w_0 + abs(z_freq) * params.w_r, ref['seed0_w'][0], atol=1e-15)
   out = augment.cosine_transform(ref['input_gray'], z_phase, z_freq)
   np.testing.assert_array_equal(out, ref['seed0_output_rgb'][..., 0])
@@ -89,7 +90,8 @@ def test_shift_hsv_lookup_tables():
                                 cv2.cvtColor(shifted_hsv, cv2.COLOR_HSV2RGB))
   # One hand-checked value: hue 170 + 100.7 = 270.7 -> mod 180 -> 90.
   pixel = cv2.cvtColor(np.array([[[170, 200, 200]]], np.uint8), cv2.COLOR_HSV2RGB)
-  assert cv2.cvtColor(augment.shift_hsv(pixel, 100.7, 0, 0), cv2.COLOR_RGB2HSV)[0, 0, 0] in (89, 90, 91)
+  hue = cv2.cvtColor(augment.shift_hsv(pixel, 100.7, 0, 0), cv2.COLOR_RGB2HSV)[0, 0, 0]
+  assert hue in (89, 90, 91)   # +-1 from the HSV <-> RGB round trip
 
 
 def test_bad_input_is_named():

@@ -63,6 +63,13 @@ def test_fixed_shapes_and_epochs(folder):
   _assert_same(batches[:3], list(_loader(_config(folder), num_epochs=1)))
 
 
+def test_process_defaults_to_jax(folder):
+  import jax
+  loader = pipeline.build_train_loader(_config(folder), 4, worker_count=0)
+  assert jax.process_count() == 1
+  assert loader.steps_per_epoch == NUM_IMAGES // 4
+
+
 def test_seed_changes_everything(folder):
   config = _config(folder)
   first = next(iter(_loader(config)))

@@ -93,7 +93,8 @@ class MegaDepth(sources.Source):
         self.scenes.append(scene)
         pairs.extend(kept)
     if not pairs:
-      raise ValueError(f'MegaDepth: no pair with overlap > {min_overlap_score} in {len(infos)} scenes')
+      raise ValueError(f'MegaDepth: no pair with overlap > {min_overlap_score} in '
+                       f'{len(infos)} scenes')
     self.pairs = np.asarray(pairs, np.int64)  # [N, 3] (scene, idx0, idx1)
 
   def __len__(self) -> int:

@@ -77,7 +77,8 @@ class AlignedPairs(sources.Source):
       splits = read_split_file(split_file)
       unknown = sorted(set(stems) - set(splits))
       if unknown:
-        raise ValueError(f'{split_file} gives no split for {len(unknown)} pairs, e.g. {unknown[:3]}')
+        raise ValueError(f'{split_file} gives no split for {len(unknown)} pairs, '
+                         f'e.g. {unknown[:3]}')
       stems = [s for s in stems if splits[s] == split]
     elif split in ('train', 'test'):
       if not 0 <= num_test < len(stems):
@@ -103,6 +104,9 @@ class AlignedPairs(sources.Source):
     if self.random_swap and rng.random() < 0.5:
       paths = paths[::-1]
     grays = [io.read_image(p) for p in paths]
+    if grays[0].shape != grays[1].shape:
+      raise ValueError(f'aligned pair {stem} differs in size: {paths[0]} {grays[0].shape} vs '
+                       f'{paths[1]} {grays[1].shape}')
     example = sources.homography_example(*grays, rng, self.ranges, self.options)
     names = [os.path.join(os.path.basename(os.path.dirname(p)), os.path.basename(p))
              for p in paths]
