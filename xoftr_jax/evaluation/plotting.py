@@ -28,37 +28,46 @@ def _bgr(image: np.ndarray) -> np.ndarray:
   return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR if image.ndim == 2 else cv2.COLOR_RGB2BGR)
 
 
-def _put_lines(canvas: np.ndarray, lines: Sequence[str], origin=(8, 22),
-               scale: float = 0.55) -> None:
-  """White text with a black outline, one entry per line, top-left first."""
+LINE_HEIGHT = 22
+
+
+def _put_lines(canvas: np.ndarray, lines: Sequence[str], origin=(8, 18),
+               scale: float = 0.55, colour=(255, 255, 255)) -> None:
+  """Text lines from `origin` down, one entry per line."""
   x, y = origin
   for line in lines:
-    for colour, thickness in (((0, 0, 0), 3), ((255, 255, 255), 1)):
-      cv2.putText(canvas, line, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour,
-                  thickness, cv2.LINE_AA)
-    y += int(26 * scale / 0.55)
+    cv2.putText(canvas, line, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1,
+                cv2.LINE_AA)
+    y += LINE_HEIGHT
 
 
 def draw_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
                  kpts1: np.ndarray, correct: np.ndarray,
-                 text: Sequence[str] = ()) -> np.ndarray:
-  """Side-by-side BGR picture `[max(H0, H1), W0 + 10 + W1, 3]`.
+                 text: Sequence[str] = (), max_lines: int = 400) -> np.ndarray:
+  """Side-by-side BGR picture `[T + max(H0, H1), W0 + 10 + W1, 3]`.
 
   kpts0, kpts1: `[N, 2]` (x, y) in the given images; correct: `[N]` bool
-  (green / red lines).
+  (green / red lines); `text` goes on a dark band of height T above the
+  images (T = 0 without text). Above `max_lines` matches, an evenly spaced
+  subset is drawn (readability; the text carries the full counts).
   """
   a, b = _bgr(image0), _bgr(image1)
   gap = 10
-  canvas = np.full((max(a.shape[0], b.shape[0]), a.shape[1] + gap + b.shape[1], 3),
+  top = LINE_HEIGHT * len(text) + 6 if text else 0
+  canvas = np.full((top + max(a.shape[0], b.shape[0]), a.shape[1] + gap + b.shape[1], 3),
                    255, np.uint8)
-  canvas[:a.shape[0], :a.shape[1]] = a
-  canvas[:b.shape[0], a.shape[1] + gap:] = b
-  shift = np.array([a.shape[1] + gap, 0.0])
+  canvas[:top] = 40
+  canvas[top:top + a.shape[0], :a.shape[1]] = a
+  canvas[top:top + b.shape[0], a.shape[1] + gap:] = b
+  shift0 = np.array([0.0, top])
+  shift1 = np.array([a.shape[1] + gap, top])
+  subset = np.unique(np.linspace(0, len(kpts0) - 1, min(len(kpts0), max_lines)).astype(int))
+  correct = np.asarray(correct, bool)
   # Wrong matches first, so that correct ones stay visible on top.
-  for n in np.argsort(np.asarray(correct, bool), kind='stable'):
+  for n in subset[np.argsort(correct[subset], kind='stable')]:
     colour = GREEN if correct[n] else RED
-    p0 = tuple(int(round(v)) for v in kpts0[n])
-    p1 = tuple(int(round(v)) for v in kpts1[n] + shift)
+    p0 = tuple(int(round(v)) for v in kpts0[n] + shift0)
+    p1 = tuple(int(round(v)) for v in kpts1[n] + shift1)
     cv2.line(canvas, p0, p1, colour, 1, cv2.LINE_AA)
     cv2.circle(canvas, p0, 2, colour, -1, cv2.LINE_AA)
     cv2.circle(canvas, p1, 2, colour, -1, cv2.LINE_AA)
