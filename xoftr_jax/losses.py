@@ -59,9 +59,8 @@ def coarse_loss(conf_matrix_0_to_1, conf_matrix_1_to_0, conf_matrix_gt, config,
           _focal_pos(_clamp_conf(conf_matrix_1_to_0), loss_config))
   if mask0 is not None:
     n = mask0.shape[0]
-    weight = (mask0.reshape(n, -1, 1) & mask1.reshape(n, 1, -1)).astype(
-        loss.dtype)
-    loss = loss * weight
+    loss = (loss * mask0.reshape(n, -1, 1).astype(loss.dtype) *
+            mask1.reshape(n, 1, -1).astype(loss.dtype))
   return (loss_config.coarse_weight * loss_config.pos_weight *
           _masked_mean(loss, pos))
 
@@ -200,9 +199,11 @@ def pretrain_loss(pred0, pred1, target0, target1, b_ids, i_ids, j_ids,
   """
   if valid is not None:
     ids_image0, ids_image1 = ids_image0 & valid, ids_image1 & valid
+    b_ids, i_ids, j_ids = (jnp.where(valid, ids, 0)
+                           for ids in (b_ids, i_ids, j_ids))
 
   def mse(pred, target, cell_ids, selected):
-    target = target[b_ids, cell_ids]
+    target = jnp.asarray(target)[b_ids, cell_ids]
     err = (jnp.where(selected[:, None, None], pred, 0.0) - target)**2
     count = jnp.maximum(jnp.sum(selected), 1) * err[0].size
     return jnp.sum(jnp.where(selected[:, None, None], err, 0.0)) / count

@@ -132,9 +132,10 @@ class DepthPoseWarp:
     zero-padded, covisibility is checked against this padded size as the
     official code does); K0/1: `[B, 3, 3]` pinhole intrinsics of the original
     resolution; T_0to1/T_1to0: `[B, 4, 4]` relative poses.
-  strict_validity: False reproduces the official code: padded coarse cells
-    are warped from (0, 0) like real points and the fine stage ignores
-    validity. True treats them (and invalid fine points) as invalid.
+  padded_cells_invalid: False (default) reproduces the official code: coarse
+    cells in the padding (mask False) are placed at (0, 0) and warped like
+    real points (harmless where the depth at (0, 0) is 0). True: they never
+    produce ground truth.
   """
   depth0: jax.Array
   depth1: jax.Array
@@ -142,7 +143,8 @@ class DepthPoseWarp:
   K1: jax.Array
   T_0to1: jax.Array
   T_1to0: jax.Array
-  strict_validity: bool = flax.struct.field(pytree_node=False, default=False)
+  padded_cells_invalid: bool = flax.struct.field(pytree_node=False,
+                                                 default=False)
 
   def warp(self, pts, reverse=False, b_ids=None):
     """Warps `[M, N, 2]` points image0 -> image1 (`reverse`: image1 -> image0).
@@ -207,16 +209,17 @@ class HomographyWarp:
     (input size times scale, padding included, like the official check against
     the padded depth map). A warped point is valid when it maps in front of the
     horizon (w > 0) and strictly inside the destination, `0 < x < width - 1`.
-  strict_validity: True (default): padded coarse cells never produce ground
-    truth (with depth they are masked by having no depth at (0, 0); a
-    homography would map (0, 0) to a real pixel) and invalid fine points are
-    dropped.
+  Points mapping through the horizon come back as NaN (they never match).
+  padded_cells_invalid: True (default): coarse cells in the padding never
+    produce ground truth (the official trick of placing them at (0, 0) relies
+    on the depth there being 0; a homography maps (0, 0) to a real pixel).
   """
   H_0to1: jax.Array
   H_1to0: jax.Array
   extent0: jax.Array
   extent1: jax.Array
-  strict_validity: bool = flax.struct.field(pytree_node=False, default=True)
+  padded_cells_invalid: bool = flax.struct.field(pytree_node=False,
+                                                 default=True)
 
   def warp(self, pts, reverse=False, b_ids=None):
     """Same contract as `DepthPoseWarp.warp`."""
@@ -224,8 +227,9 @@ class HomographyWarp:
     h, extent = ((self.H_1to0, self.extent0) if reverse else
                  (self.H_0to1, self.extent1))
     warped, w = _apply_homography(h[b_ids], pts)
+    warped = jnp.where((w > 1e-8)[..., None], warped, jnp.nan)
     width, height = extent[b_ids, 0][:, None], extent[b_ids, 1][:, None]
-    valid = ((w > 1e-8) & (warped[..., 0] > 0) & (warped[..., 0] < width - 1) &
+    valid = ((warped[..., 0] > 0) & (warped[..., 0] < width - 1) &
              (warped[..., 1] > 0) & (warped[..., 1] < height - 1))
     return warped, valid
 
@@ -265,10 +269,13 @@ def _scale(batch, key):
   return jnp.ones((batch['image0'].shape[0], 2), jnp.float32)
 
 
-def warp_from_batch(batch, strict_validity=None):
-  """The warp described by `batch`: `H_0to1` (homography) or depth + pose."""
-  kwargs = {} if strict_validity is None else {'strict_validity':
-                                               strict_validity}
+def warp_from_batch(batch, padded_cells_invalid=None):
+  """The warp described by `batch`: `H_0to1` (homography) or depth + pose.
+
+  `padded_cells_invalid`: override the warp's default (see the classes).
+  """
+  kwargs = ({} if padded_cells_invalid is None else
+            {'padded_cells_invalid': padded_cells_invalid})
   if 'H_0to1' in batch:
     h_0to1 = jnp.asarray(batch['H_0to1'], jnp.float32)
     h_1to0 = (jnp.asarray(batch['H_1to0'], jnp.float32) if 'H_1to0' in batch
@@ -311,7 +318,7 @@ def compute_supervision_coarse(batch, config, warp=None):
     batch: `image0/1` `[B, H, W]`, optional `mask0/1` `[B, H/8, W/8]`,
       optional `scale0/1` `[B, 2]`, and the geometry keys of `warp_from_batch`.
     config: the full config (`config.model.resolution`).
-    warp: a `DepthPoseWarp` / `HomographyWarp`; default `warp_from_batch(batch)`.
+    warp: a `DepthPoseWarp` / `HomographyWarp` (default: from the batch).
 
   Returns a dict:
     conf_matrix_gt: `[B, L, S]` bool. Cell i of image0 matches the cell its
@@ -328,26 +335,27 @@ def compute_supervision_coarse(batch, config, warp=None):
   stride = config.model.resolution[0]
   (h0_i, w0_i), (h1_i, w1_i) = _image_hw(batch, 'image0'), _image_hw(
       batch, 'image1')
-  h0, w0, h1, w1 = h0_i // stride, w0_i // stride, h1_i // stride, w1_i // stride
+  h0, w0 = h0_i // stride, w0_i // stride
+  h1, w1 = h1_i // stride, w1_i // stride
   scale0 = stride * _scale(batch, 'scale0')[:, None]                # [B, 1, 2]
   scale1 = stride * _scale(batch, 'scale1')[:, None]
   grid_pt0_i = scale0 * _grid(h0, w0)[None]                       # [B, L, 2]
   grid_pt1_i = scale1 * _grid(h1, w1)[None]
   if 'mask0' in batch:
-    mask0 = batch['mask0'].reshape(batch['mask0'].shape[0], -1)
-    mask1 = batch['mask1'].reshape(batch['mask1'].shape[0], -1)
+    mask0 = batch['mask0'].reshape(batch['mask0'].shape[0], -1).astype(bool)
+    mask1 = batch['mask1'].reshape(batch['mask1'].shape[0], -1).astype(bool)
     grid_pt0_i = jnp.where(mask0[..., None], grid_pt0_i, 0.0)
     grid_pt1_i = jnp.where(mask1[..., None], grid_pt1_i, 0.0)
 
   w_pt0_i, valid0 = warp.warp(grid_pt0_i)
   w_pt1_i, valid1 = warp.warp(grid_pt1_i, reverse=True)
-  if warp.strict_validity and 'mask0' in batch:
+  if warp.padded_cells_invalid and 'mask0' in batch:
     valid0, valid1 = valid0 & mask0, valid1 & mask1
   w_pt0_i = jnp.where(valid0[..., None], w_pt0_i, 0.0)
   w_pt1_i = jnp.where(valid1[..., None], w_pt1_i, 0.0)
 
-  nearest1 = _nearest_cell(_divide(w_pt0_i, scale1), w1, h1)               # [B, L]
-  nearest0 = _nearest_cell(_divide(w_pt1_i, scale0), w0, h0)               # [B, S]
+  nearest1 = _nearest_cell(_divide(w_pt0_i, scale1), w1, h1)       # [B, L]
+  nearest0 = _nearest_cell(_divide(w_pt1_i, scale0), w0, h0)       # [B, S]
   cells0, cells1 = jnp.arange(h0 * w0), jnp.arange(h1 * w1)
   conf_gt = (((nearest1[:, :, None] == cells1) & (nearest1 != 0)[:, :, None]) |
              ((nearest0[:, None, :] == cells0[:, None]) &
@@ -396,7 +404,8 @@ def compute_supervision_fine(batch, config, b_ids, i_ids, j_ids, valid=None,
   (0, 0) and warped like real points). Token k of window0 matches token l of
   window1 when k's warped point rounds to l and l's warped point rounds back
   to k (mutual nearest); token 0 never matches; as in the official code the
-  warp's validity is ignored (unless `warp.strict_validity`).
+  warp's validity is ignored (NaN points, e.g. through a homography's
+  horizon, never match).
 
   Args:
     batch, config, warp: as `compute_supervision_coarse`
@@ -407,6 +416,9 @@ def compute_supervision_fine(batch, config, b_ids, i_ids, j_ids, valid=None,
   Returns conf_matrix_f_gt `[M, W_f**2, W_f**2]` float32 (0/1).
   """
   warp = warp_from_batch(batch) if warp is None else warp
+  if valid is not None:
+    b_ids, i_ids, j_ids = (jnp.where(valid, ids, 0)
+                           for ids in (b_ids, i_ids, j_ids))
   stride_c, stride_f = config.model.resolution
   win = config.model.fine_window_size
   (h0_i, w0_i), (h1_i, w1_i) = _image_hw(batch, 'image0'), _image_hw(
@@ -417,7 +429,7 @@ def compute_supervision_fine(batch, config, b_ids, i_ids, j_ids, valid=None,
   offsets = _grid(win, win) - win // 2                             # [WW, 2]
 
   def window_points(cell_ids, w_c, h_i, w_i, scale_key):
-    """Original-resolution points `[M, WW, 2]` of each window, and its origin."""
+    """Original-resolution points `[M, WW, 2]` of the windows, their origin."""
     cell = jnp.stack([cell_ids % w_c, cell_ids // w_c], -1).astype(jnp.float32)
     grid_f = f_per_c * cell[:, None] + offsets                      # [M, WW, 2]
     inside = ((grid_f[..., 0] >= 0) & (grid_f[..., 0] < w_i // stride_f) &
@@ -429,13 +441,10 @@ def compute_supervision_fine(batch, config, b_ids, i_ids, j_ids, valid=None,
 
   pts0, origin0, scale0 = window_points(i_ids, w0_c, h0_i, w0_i, 'scale0')
   pts1, origin1, scale1 = window_points(j_ids, w1_c, h1_i, w1_i, 'scale1')
-  w_pt0, valid0 = warp.warp(pts0, b_ids=b_ids)
-  w_pt1, valid1 = warp.warp(pts1, reverse=True, b_ids=b_ids)
+  w_pt0, _ = warp.warp(pts0, b_ids=b_ids)
+  w_pt1, _ = warp.warp(pts1, reverse=True, b_ids=b_ids)
   w_pt0_f = _divide(w_pt0, scale1) - origin1[:, None]
   w_pt1_f = _divide(w_pt1, scale0) - origin0[:, None]
-  if warp.strict_validity:
-    w_pt0_f = jnp.where(valid0[..., None], w_pt0_f, -1.0)
-    w_pt1_f = jnp.where(valid1[..., None], w_pt1_f, -1.0)
   nearest1 = _nearest_cell(w_pt0_f, win, win)                      # [M, WW]
   nearest0 = _nearest_cell(w_pt1_f, win, win)
   loop_back = jnp.take_along_axis(nearest0, nearest1, axis=1)
