@@ -1,5 +1,6 @@
 """The matcher interface: OpenCV baselines, the xoftr-jax adapter, optional peers."""
 import importlib.util
+import json
 
 import cv2
 import numpy as np
@@ -78,3 +79,4 @@ def test_xoftr_adapter_matches_the_api(fixtures_dir):
   assert np.all((out['keypoints0'] >= 0) & (out['keypoints0'] <= [160, 120]))
   assert adapter.settings()['weights'] == str(checkpoint)
   assert adapter.settings()['config']['preprocess']['resize'] == 160
+  json.dumps(adapter.settings())  # Goes into results.json.

@@ -123,13 +123,10 @@ class XoFTRMatcher:
     self._matcher = api.Matcher.from_checkpoint(checkpoint, config=config)
     self.name = 'xoftr'
     self.checkpoint = str(checkpoint)
-    self.config = config
 
   def settings(self) -> dict[str, Any]:
-    config = self.config
-    if config is not None and hasattr(config, 'to_dict'):
-      config = config.to_dict()
-    return {'weights': self.checkpoint, 'config': config}
+    # The effective config (the stored or default one when `config` is None).
+    return {'weights': self.checkpoint, 'config': self._matcher.config.to_dict()}
 
   def match(self, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
     out = self._matcher.match(check_image('image0', image0),
