@@ -67,7 +67,7 @@ def test_training_losses_match_official(step, warp, loss_fn, extra):
   # order would show at ~1e-3 relative on the smallest distances).
   np.testing.assert_allclose(np.asarray(out['sub_distance'][:num]),
                              step['sym_epi_dist'], rtol=1e-5)
-  assert np.all(np.asarray(out['sub_distance'][num:]) == 0)
+  assert np.all(np.asarray(out['sub_distance'][num:]) == np.inf)
 
 
 def test_loss_terms_without_optional_inputs(step, warp, config):

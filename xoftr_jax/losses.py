@@ -88,7 +88,8 @@ def subpixel_distance(warp, mkpts0, mkpts1, m_bids, match_valid=None):
 
   Epipolar distance for a `DepthPoseWarp`, normalised transfer error for a
   `HomographyWarp` (see `supervision`). Keypoints `[F, 2]` are original-
-  resolution pixels; invalid slots are evaluated at a dummy point and get 0.
+  resolution pixels; invalid slots are evaluated at a dummy point and get
+  +inf, so no filter ever selects them.
   """
   if match_valid is None:
     return warp.subpixel_distance(mkpts0, mkpts1, m_bids)
@@ -96,7 +97,7 @@ def subpixel_distance(warp, mkpts0, mkpts1, m_bids, match_valid=None):
   dist = warp.subpixel_distance(jnp.where(keep, mkpts0, 0.0),
                                 jnp.where(keep, mkpts1, 0.0),
                                 jnp.where(match_valid, m_bids, 0))
-  return jnp.where(match_valid, dist, 0.0)
+  return jnp.where(match_valid, dist, jnp.inf)
 
 
 def _subpixel_terms(distance, match_valid):
