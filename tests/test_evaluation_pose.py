@@ -153,6 +153,8 @@ def test_sets_average_their_scenes_aucs():
   pooled = metrics.error_auc([1.0, 30.0, np.inf])
   assert summary['overall']['auc@5'] == pytest.approx(100 * pooled['auc@5'])
   assert summary['overall']['prec@5e-04'] == pytest.approx(50.0)
+  assert summary['sets']['a_x']['prec@5e-04'] == pytest.approx(50.0)
+  assert summary['sets']['a_x']['num_pairs'] == 3
 
 
 def test_eval_pose_tool_runs_and_counts_failures(dataset, tmp_path):

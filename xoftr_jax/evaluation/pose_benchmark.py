@@ -180,8 +180,10 @@ def summarize(rows: list[dict[str, Any]], protocol: PoseProtocol) -> dict[str, A
   per_set = {}
   for scene, values in per_scene.items():
     per_set.setdefault(scene_set(scene), []).append(values)
-  auc_keys = list(_aucs_percent([], protocol.auc_thresholds))
-  per_set = {name: {**{k: float(np.mean([v[k] for v in group])) for k in auc_keys},
+  # Like the official aggregation: a set's AUC (and here precision) is the
+  # mean over its scenes.
+  mean_keys = [*_aucs_percent([], protocol.auc_thresholds), f'prec@{protocol.epi_err_thr:.0e}']
+  per_set = {name: {**{k: float(np.mean([v[k] for v in group])) for k in mean_keys},
                     'num_scenes': len(group),
                     'num_pairs': sum(v['num_pairs'] for v in group)}
              for name, group in per_set.items()}
