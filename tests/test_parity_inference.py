@@ -45,9 +45,12 @@ def test_coarse_matching(checks):
   assert len(group) == 4
 
 
-def test_fine_process_windows(checks):
+def test_fine_process_windows(checks, fixtures_dir):
+  import numpy as np
   group = _assert_group(checks, 'same_size/win_')
-  assert len(group) >= 18  # c, m unfold/self/cross/down, f unfold/self/out for both images
+  with np.load(fixtures_dir / 'infer_same_size.npz') as z:
+    stored = [k for k in z.files if k.startswith('win_') and k != 'win_idx']
+  assert len(group) == len(stored) > 0  # every stored per-window intermediate is compared
 
 
 def test_fine_matching(checks):
