@@ -13,6 +13,11 @@ random); image1 is the other modality warped by a random homography in the
 paper's ranges, returned as `H_0to1` (original pixels of image0 -> image1).
 With `homographies_per_pair` k, each pair appears k times with independent
 homographies (the paper's benchmark uses 5).
+
+With `mim_patch_size > 0` the source serves MIM pretraining instead (like the
+KAIST source, but respecting this split): the pair stays aligned (`H_0to1` is
+the identity), images are square padded and normalised as `read_pretrain_gray`,
+and each image gets a random MAE patch mask (`kaist.mim_mask`).
 """
 from __future__ import annotations
 
@@ -21,6 +26,7 @@ import os
 import numpy as np
 
 from xoftr_jax.data import io
+from xoftr_jax.data import kaist
 from xoftr_jax.data import sources
 
 IMAGE_EXTENSIONS = ('.jpg', '.jpeg', '.png', '.bmp', '.tif', '.tiff')
@@ -58,7 +64,9 @@ class AlignedPairs(sources.Source):
                homographies_per_pair: int = 1, random_swap: bool = False,
                resize: int | None = 640, df: int | None = 8, pad: bool = True,
                scale_range=(0.8, 1.2), perspective_range=(-0.15, 0.15),
-               rotation_range_deg=(-15.0, 15.0), coarse_stride: int = 8, name: str | None = None):
+               rotation_range_deg=(-15.0, 15.0), coarse_stride: int = 8, name: str | None = None,
+               mim_patch_size: int = 0, mim_mask_ratio: float = 0.5,
+               mim_margins: tuple[float, ...] = (0.0, 0.4, 0.0, 0.0)):
     if len(folders) != 2:
       raise ValueError(f'folders must name two modalities, got {folders}')
     if homographies_per_pair < 1:
@@ -68,6 +76,9 @@ class AlignedPairs(sources.Source):
     self.ranges = sources.homography_ranges(scale_range, perspective_range, rotation_range_deg)
     self.homographies_per_pair = homographies_per_pair
     self.random_swap = random_swap
+    self.mim = (mim_patch_size, mim_mask_ratio, tuple(mim_margins)) if mim_patch_size else None
+    if self.mim and not pad:
+      raise ValueError('MIM masks need square padded images: set pad=True')
     images = [list_images(os.path.join(root, folder)) for folder in folders]
     unpaired = sorted(set(images[0]) ^ set(images[1]))
     if unpaired:
@@ -96,7 +107,8 @@ class AlignedPairs(sources.Source):
 
   @property
   def signature(self) -> sources.Signature:
-    return sources.Signature(sources.WARP_HOMOGRAPHY, image_size=self.options.image_size)
+    return sources.Signature(sources.WARP_HOMOGRAPHY, mim=self.mim is not None,
+                             image_size=self.options.image_size)
 
   def load(self, index: int, rng: np.random.Generator) -> dict:
     pair, repeat = divmod(self._check_index(index), self.homographies_per_pair)
@@ -107,7 +119,15 @@ class AlignedPairs(sources.Source):
     if grays[0].shape != grays[1].shape:
       raise ValueError(f'aligned pair {stem} differs in size: {paths[0]} {grays[0].shape} vs '
                        f'{paths[1]} {grays[1].shape}')
-    example = sources.homography_example(*grays, rng, self.ranges, self.options)
+    if self.mim:
+      example = io.pair_fields(*(self.options.prepare(g, with_norm=True) for g in grays))
+      size = example['image0'].shape[0]
+      for side in (0, 1):
+        example[f'mae_mask{side}'] = kaist.mim_mask(size, *self.mim, rng)
+      example.update(H_0to1=np.eye(3, dtype=np.float32),
+                     warp_kind=np.int32(sources.WARP_HOMOGRAPHY))
+    else:
+      example = sources.homography_example(*grays, rng, self.ranges, self.options)
     names = [os.path.join(os.path.basename(os.path.dirname(p)), os.path.basename(p))
              for p in paths]
     example.update(pair_id=sources.make_pair_id(self.name, f'h{repeat}', *names),

@@ -1,0 +1,35 @@
+"""Training fields shared by the run configs (train.py); official values by default."""
+import ml_collections
+
+
+def add_training_fields(config: ml_collections.ConfigDict, objective: str) -> ml_collections.ConfigDict:
+  """Adds `objective`, `optim`, the loop/checkpoint/eval settings to a model config."""
+  config.objective = objective          # 'matching' (fine-tuning) | 'pretrain' (MIM)
+  config.seed = 66                      # official TRAINER.SEED
+  config.batch_size = 16                # GLOBAL batch (official: 2 per GPU x 8 GPUs)
+  config.num_epochs = 30
+  config.total_steps = 0                # > 0 stops there instead (smoke runs, benchmarks)
+  config.init_from = ''                 # orbax workdir / .npz / official .ckpt to start from
+
+  optim = config.optim = ml_collections.ConfigDict()
+  optim.name = 'adamw'
+  optim.canonical_lr = 6e-3             # official defaults (run configs override)
+  optim.canonical_bs = 64               # lr = canonical_lr * batch_size / canonical_bs
+  optim.weight_decay = 0.1
+  optim.warmup_step = 4800
+  optim.warmup_ratio = 0.0
+  optim.milestones = (3, 6, 9, 12)      # epochs
+  optim.gamma = 0.5
+  optim.gradient_clipping = 0.5
+
+  config.log_every_steps = 100
+  config.checkpoint_every_steps = 1000
+  config.keep_checkpoints = 3           # the last N (plus the best by eval.best_metric)
+  config.eval = ml_collections.ConfigDict()
+  config.eval.kind = 'none'             # 'pose' | 'homography' | 'none'
+  config.eval.every_steps = 0           # 0: once per epoch
+  config.eval.max_pairs = 0             # 0: all
+  config.eval.best_metric = ''
+  config.eval.ransac_threshold = 3.0    # px for homography; pose uses the official 1.5
+  config.eval.num_pictures = 2          # match pictures written to TensorBoard
+  return config

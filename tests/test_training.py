@@ -1,0 +1,198 @@
+"""The training system: train.py end to end, overfitting, 4-device equivalence, kill and resume."""
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import cv2
+import jax
+import numpy as np
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def write_pairs(root: pathlib.Path, n: int = 6, size=(96, 128)) -> pathlib.Path:
+  """A RoadScene-layout folder of aligned synthetic 'visible'/'infrared' pairs."""
+  rng = np.random.default_rng(0)
+  for folder in ('visible', 'infrared'):
+    (root / folder).mkdir(parents=True, exist_ok=True)
+  for k in range(n):
+    tex = cv2.GaussianBlur(rng.random(size).astype(np.float32), (0, 0), 2.0)
+    tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    cv2.imwrite(str(root / 'visible' / f'P{k:03d}.png'), tex)
+    cv2.imwrite(str(root / 'infrared' / f'P{k:03d}.png'), 255 - tex)   # inverted "thermal"
+  return root
+
+
+def smoke_config(root, objective='matching', **overrides):
+  from xoftr_jax.configs import cpu_smoke
+  config = cpu_smoke.get_config(objective)
+  for split in config.data.values():
+    split.sources.roadscene.root = str(root)
+    split.sources.roadscene.num_test = 2
+    split.sources.roadscene.resize = 64
+  for key, value in overrides.items():
+    node = config
+    *path, leaf = key.split('.')
+    for p in path:
+      node = node[p]
+    node[leaf] = value
+  return config
+
+
+def cli_overrides(root):
+  return [f'--config.data.train.sources.roadscene.root={root}',
+          '--config.data.train.sources.roadscene.num_test=2',
+          '--config.data.train.sources.roadscene.resize=64',
+          '--config.data.val.sources.roadscene.root=' + str(root),
+          '--config.data.val.sources.roadscene.num_test=2',
+          '--config.data.val.sources.roadscene.resize=64']
+
+
+@pytest.fixture(scope='module')
+def pairs(tmp_path_factory):
+  return write_pairs(tmp_path_factory.mktemp('pairs'))
+
+
+def test_optimizer_recipe():
+  import ml_collections
+  from xoftr_jax import optimizer
+  optim = ml_collections.ConfigDict(dict(name='adamw', canonical_lr=8e-3, canonical_bs=64,
+                                         weight_decay=0.1, warmup_step=10, warmup_ratio=0.1,
+                                         milestones=(2, 4), gamma=0.5, gradient_clipping=0.5))
+  assert optimizer.true_learning_rate(optim, 16) == pytest.approx(2e-3)
+  sched = optimizer.learning_rate_schedule(optim, 2e-3, steps_per_epoch=5)
+  assert float(sched(0)) == pytest.approx(2e-4)
+  assert float(sched(5)) == pytest.approx(2e-4 + 0.5 * 1.8e-3)
+  after = 2e-4 + 9 / 10 * 1.8e-3         # the official rate stays at the last warm-up value
+  assert float(sched(10)) == pytest.approx(0.5 * after)   # epoch 2: first milestone passed
+  assert float(sched(19)) == pytest.approx(0.5 * after)
+  assert float(sched(20)) == pytest.approx(0.25 * after)  # epoch 4
+  with pytest.raises(ValueError, match='adamw'):
+    optimizer.build_optimizer(ml_collections.ConfigDict({**optim.to_dict(), 'name': 'sgd'}), 16, 5)
+
+
+def test_both_objectives_end_to_end(pairs, tmp_path):
+  from xoftr_jax import training
+  result = training.train_and_evaluate(smoke_config(pairs, total_steps=3, log_every_steps=1,
+                                                    **{'eval.every_steps': 3, 'eval.max_pairs': 2}),
+                                       tmp_path / 'match')
+  assert result['step'] == 3 and np.isfinite(result['loss'])
+  assert 'val/auc@10px' in result and result['val/num_pairs'] == 2
+  assert (tmp_path / 'match' / 'checkpoints' / '3').is_dir()
+  assert (tmp_path / 'match' / 'best').is_dir()
+  events = list((tmp_path / 'match' / 'tensorboard').glob('events.out.tfevents.*'))
+  assert events and events[0].stat().st_size > 0
+  result = training.train_and_evaluate(smoke_config(pairs, 'pretrain', total_steps=2,
+                                                    log_every_steps=1), tmp_path / 'mim')
+  assert result['step'] == 2 and np.isfinite(result['loss']) and result['loss0'] > 0
+
+
+def test_overfitting_one_pair_lowers_the_loss(tmp_path):
+  from xoftr_jax import training
+  root = write_pairs(tmp_path / 'one', n=3)
+  config = smoke_config(root, total_steps=30, log_every_steps=1, batch_size=1, **{
+      'eval.kind': 'none', 'eval.best_metric': '', 'optim.warmup_step': 0,
+      'optim.milestones': (), 'optim.canonical_lr': 0.064})   # lr 1e-3 at batch 1
+  src = config.data.train.sources.roadscene
+  src.num_test = 2                                            # a single training pair ...
+  src.random_swap = False                                     # ... under one fixed homography
+  src.scale_range, src.perspective_range, src.rotation_range_deg = (1.1, 1.1), (0.05, 0.05), (8.0, 8.0)
+  history = training.train_and_evaluate(config, tmp_path / 'run')['history']
+  losses = [row['loss'] for row in history]
+  assert len(losses) == 30
+  first, last = np.mean(losses[:3]), np.mean(losses[-3:])
+  assert last < 0.7 * first, (first, last)
+
+
+EQUIVALENCE = r'''
+import json, os, sys
+import jax, jax.numpy as jnp, numpy as np
+sys.path.insert(0, sys.argv[2])
+from tests.test_training import smoke_config
+from xoftr_jax import data, distributed, optimizer, training
+from jax.sharding import Mesh
+config = smoke_config(sys.argv[1], batch_size=4)
+batch = next(iter(data.build_train_loader(config.data.train, 4, process_index=0, process_count=1,
+                                          worker_count=0)))
+net, init = training.build_model(config)
+tx, _ = optimizer.build_optimizer(config.optim, 4, 10)
+v = init(net, jax.random.PRNGKey(0))
+state = training.TrainState(step=jnp.zeros((), jnp.int32), params=v['params'],
+                            batch_stats=v['batch_stats'], opt_state=tx.init(v['params']),
+                            rng=jax.random.PRNGKey(1))
+keys = training.batch_keys(config)
+out = {}
+for n in (1, 4):
+  mesh = Mesh(np.asarray(jax.devices()[:n]), ('data',))
+  rep = distributed.replicated(mesh)
+  step = jax.jit(training.make_train_step(config, net, tx, return_grads=True),
+                 in_shardings=(rep, distributed.data_sharding(mesh)))
+  new, metrics, grads = step(jax.device_put(state, rep),
+                             distributed.global_batch({k: batch[k] for k in keys if k in batch}, mesh))
+  updates = jax.tree.map(lambda a, b: a - b, new.params, state.params)
+  out[n] = jax.device_get((metrics['loss'], grads, updates, new.batch_stats))
+loss1, loss4 = float(out[1][0]), float(out[4][0])
+def worst(a, b):  # largest difference relative to the largest entry, over all tensors
+  x = np.concatenate([np.ravel(t) for t in jax.tree.leaves(a)])
+  y = np.concatenate([np.ravel(t) for t in jax.tree.leaves(b)])
+  return float(np.abs(x - y).max() / np.abs(x).max())
+print(json.dumps(dict(devices=jax.device_count(), loss1=loss1, loss4=loss4,
+                      grads=worst(out[1][1], out[4][1]), updates=worst(out[1][2], out[4][2]),
+                      max_update=max(float(np.abs(u).max()) for u in jax.tree.leaves(out[1][2])),
+                      batch_stats=worst(out[1][3], out[4][3]))))
+'''
+
+
+def test_four_devices_equal_one_device(pairs):
+  env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=4')
+  proc = subprocess.run([sys.executable, '-c', EQUIVALENCE, str(pairs), str(REPO)], env=env,
+                        cwd=REPO, capture_output=True, text=True, timeout=900)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  r = json.loads(proc.stdout.strip().splitlines()[-1])
+  assert r['devices'] == 4
+  assert r['loss4'] == pytest.approx(r['loss1'], rel=1e-5)
+  # Same global batch: only the reduction order differs between 1 and 4 devices, so
+  # gradients and BatchNorm statistics agree to float32 rounding (~1e-6 relative).
+  assert r['grads'] < 1e-5 and r['batch_stats'] < 1e-5, r
+  # Adam's first step divides by |g| + eps, which magnifies the rounding of the
+  # near-zero gradient entries: the updated parameters agree to a few percent of
+  # one step (a step being ~lr = 5e-5 here), i.e. to ~1e-6 in absolute terms.
+  assert r['updates'] < 0.05, r
+  assert r['updates'] * r['max_update'] < 5e-6, r
+
+
+def _train_cmd(workdir, root):
+  return [sys.executable, str(REPO / 'train.py'), '--config', str(REPO / 'configs' / 'cpu_smoke.py'),
+          '--workdir', str(workdir), '--config.total_steps=6', '--config.checkpoint_every_steps=3',
+          '--config.eval.kind=none', '--config.eval.best_metric=', *cli_overrides(root)]
+
+
+def _final_params(workdir):
+  import orbax.checkpoint as ocp
+  with ocp.CheckpointManager(workdir / 'checkpoints', item_names=('state', 'data')) as mngr:
+    assert mngr.latest_step() == 6
+    restored = mngr.restore(6, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+  return restored['state']['params']
+
+
+def test_killed_run_resumes_bit_identically(pairs, tmp_path):
+  full, killed = tmp_path / 'full', tmp_path / 'killed'
+  subprocess.run(_train_cmd(full, pairs), check=True, cwd=REPO, capture_output=True, timeout=900)
+  proc = subprocess.Popen(_train_cmd(killed, pairs), cwd=REPO, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+  deadline = time.time() + 900
+  while not (killed / 'checkpoints' / '3').is_dir():
+    assert proc.poll() is None and time.time() < deadline, 'run ended before its step-3 checkpoint'
+    time.sleep(0.02)
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  assert not (killed / 'checkpoints' / '6').exists(), 'the run finished before it was killed'
+  subprocess.run(_train_cmd(killed, pairs), check=True, cwd=REPO, capture_output=True, timeout=900)
+  a, b = _final_params(full), _final_params(killed)
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    np.testing.assert_array_equal(x, y)

@@ -1,0 +1,53 @@
+"""The official optimisation recipe in optax: AdamW, linear warm-up, multi-step decay, clipping.
+
+Official (PL_XoFTR.configure_optimizers / optimizer_step, src/optimizers):
+* true lr = canonical_lr * global batch size / canonical_bs (64);
+* AdamW (betas 0.9/0.999, eps 1e-8, decoupled weight decay `adamw_decay`);
+* for step < warmup_step: lr = base + step / warmup_step * (true_lr - base), with
+  base = warmup_ratio * true_lr; afterwards MultiStepLR at EPOCH milestones with
+  `gamma`. The official warm-up writes the rate into the optimiser and the
+  (chainable) MultiStepLR only multiplies what it finds, so after warm-up the
+  rate stays at the LAST warm-up value (true_lr * (1 - (1 - ratio) / warmup_step))
+  times gamma per passed milestone; reproduced here;
+* gradient-norm clipping at `gradient_clipping` (Lightning's clip_grad_norm_ adds
+  1e-6 to the norm in the clip factor; optax does not — a relative difference
+  below 1e-6 on clipped steps).
+"""
+import jax.numpy as jnp
+import ml_collections
+import optax
+
+
+def true_learning_rate(optim: ml_collections.ConfigDict, global_batch_size: int) -> float:
+  return optim.canonical_lr * global_batch_size / optim.canonical_bs
+
+
+def learning_rate_schedule(optim: ml_collections.ConfigDict, true_lr: float,
+                           steps_per_epoch: int) -> optax.Schedule:
+  """lr as a function of the global step (see the module docstring)."""
+  warmup = int(optim.warmup_step)
+  base = optim.warmup_ratio * true_lr
+  after = base + (warmup - 1) / warmup * (true_lr - base) if warmup > 0 else true_lr
+  milestones = jnp.asarray(sorted(optim.milestones), jnp.int32)
+
+  def schedule(step):
+    step = jnp.asarray(step)
+    epoch = step // steps_per_epoch
+    decay = optim.gamma ** jnp.sum(milestones <= epoch)
+    warm = base + step / max(warmup, 1) * (true_lr - base)
+    return jnp.where(step < warmup, warm, after * decay)
+
+  return schedule
+
+
+def build_optimizer(optim: ml_collections.ConfigDict, global_batch_size: int,
+                    steps_per_epoch: int):
+  """-> (optax transformation, lr schedule) for `config.optim`."""
+  if optim.name != 'adamw':
+    raise ValueError(f"config.optim.name must be 'adamw' (the official recipe), got {optim.name!r}")
+  schedule = learning_rate_schedule(optim, true_learning_rate(optim, global_batch_size),
+                                    steps_per_epoch)
+  tx = optax.chain(
+      optax.clip_by_global_norm(optim.gradient_clipping),
+      optax.adamw(schedule, b1=0.9, b2=0.999, eps=1e-8, weight_decay=optim.weight_decay))
+  return tx, schedule
