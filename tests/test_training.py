@@ -182,8 +182,12 @@ def _final_params(workdir):
 
 def test_killed_run_resumes_bit_identically(pairs, tmp_path):
   full, killed = tmp_path / 'full', tmp_path / 'killed'
-  subprocess.run(_train_cmd(full, pairs), check=True, cwd=REPO, capture_output=True, timeout=900)
-  proc = subprocess.Popen(_train_cmd(killed, pairs), cwd=REPO, stdout=subprocess.DEVNULL,
+  # The three runs share XLA's persistent compilation cache: one compile, not three.
+  env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / 'xla_cache'))
+  run = lambda wd: subprocess.run(_train_cmd(wd, pairs), check=True, cwd=REPO, env=env,
+                                  capture_output=True, timeout=900)
+  run(full)
+  proc = subprocess.Popen(_train_cmd(killed, pairs), cwd=REPO, env=env, stdout=subprocess.DEVNULL,
                           stderr=subprocess.DEVNULL)
   deadline = time.time() + 900
   while not (killed / 'checkpoints' / '3').is_dir():
@@ -192,7 +196,7 @@ def test_killed_run_resumes_bit_identically(pairs, tmp_path):
   proc.send_signal(signal.SIGKILL)
   proc.wait()
   assert not (killed / 'checkpoints' / '6').exists(), 'the run finished before it was killed'
-  subprocess.run(_train_cmd(killed, pairs), check=True, cwd=REPO, capture_output=True, timeout=900)
+  run(killed)
   a, b = _final_params(full), _final_params(killed)
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
     np.testing.assert_array_equal(x, y)

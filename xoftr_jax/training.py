@@ -114,6 +114,16 @@ def _add_picture(writer, tag: str, bgr: np.ndarray, step: int) -> None:
       value=[summary_pb2.Summary.Value(tag=tag, image=image)]), step)
 
 
+def _log_mim_picture(writer, aux, target: np.ndarray, stride: int, step: int) -> None:
+  """Image0 of the first pair: masked input | reconstruction (masked cells) | target."""
+  out = jax.device_get(aux['output'])
+  first = np.asarray(out.b_ids) == 0
+  pred = np.asarray(out.pred0)[first]
+  shown = (np.asarray(out.ids_image0) & np.asarray(out.valid))[first]
+  image = visualize.mim_picture(np.asarray(out.masked_image0[0]), target, pred, shown, stride)
+  _add_picture(writer, 'train/mim_image0', image, step)
+
+
 def _checkpoint_managers(workdir: pathlib.Path, config):
   latest = ocp.CheckpointManager(
       workdir / 'checkpoints', item_names=('state', 'data'),
@@ -294,6 +304,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
                        in_shardings=(replicated, distributed.data_sharding(mesh)),
                        out_shardings=(replicated, replicated), donate_argnums=0)
 
+  # MIM pictures (masked input | reconstruction | target) at every evaluation interval.
+  mim_forward = None
+  if config.objective == 'pretrain' and writer is not None:
+    compute = loss_fn(config, net)
+    mim_forward = jax.jit(lambda st, b: compute(st.params, st.batch_stats, b, st.rng)[1][2])
+
   # ---- Checkpoints: resume from the latest.
   latest, best = _checkpoint_managers(workdir, config)
   iterator = iter(train_loader)
@@ -346,6 +362,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
         last_metrics = host
         history.append({'step': step, **host})
       save = step % config.checkpoint_every_steps == 0 or step == total_steps
+      if mim_forward is not None and (step % eval_every == 0 or step == total_steps):
+        aux = mim_forward(state, distributed.global_batch({k: local[k] for k in keys if k in local},
+                                                          mesh))
+        _log_mim_picture(writer, aux, np.asarray(local['image0_norm'][0]),
+                         config.model.resolution[0], step)
       if eval_loader is not None and (step % eval_every == 0 or step == total_steps):
         variables = _local({'params': state.params, 'batch_stats': state.batch_stats})
         result, pictures = evaluate(config, net, variables, eval_loader,

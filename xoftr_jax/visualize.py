@@ -50,3 +50,34 @@ def save_matches(path, *args, **kwargs) -> None:
   """`draw_matches(...)` written to `path` (PNG/JPEG by extension)."""
   if not cv2.imwrite(str(path), draw_matches(*args, **kwargs)):
     raise OSError(f'could not write the match picture to {path}')
+
+
+def _to_u8(image: np.ndarray, lo: float, hi: float) -> np.ndarray:
+  return np.clip((image - lo) / max(hi - lo, 1e-6) * 255.0, 0, 255).astype(np.uint8)
+
+
+def mim_picture(masked: np.ndarray, target: np.ndarray, pred: np.ndarray, masked_cells: np.ndarray,
+                stride: int = 8) -> np.ndarray:
+  """MIM pretraining picture: masked input | reconstruction | target (BGR uint8).
+
+  masked, target `[H, W]` (normalised images); pred `[L, WW, s*s]` decoded
+  windows of the `L` coarse cells (token (h, w) pixel (p, q) lies at
+  `(stride*y - stride/2 + s*h + p, stride*x - stride/2 + s*w + q)`, the official
+  patchify layout); masked_cells `[L]` bool: cells whose prediction is shown.
+  """
+  h, w = target.shape
+  ww, ss = pred.shape[1], pred.shape[2]
+  win, s = int(round(ww ** 0.5)), int(round(ss ** 0.5))
+  size = win * s
+  half = size // 2 - 1 if size % 2 == 0 else size // 2   # the patchify padding
+  width_c = w // stride
+  recon = masked.astype(np.float32).copy()
+  canvas = np.pad(recon, half)
+  for cell in np.nonzero(masked_cells)[0]:
+    y, x = divmod(int(cell), width_c)
+    block = pred[cell].reshape(win, win, s, s).transpose(0, 2, 1, 3).reshape(size, size)
+    canvas[y * stride:y * stride + size, x * stride:x * stride + size] = block
+  recon = canvas[half:half + h, half:half + w]
+  lo, hi = float(np.percentile(target, 1)), float(np.percentile(target, 99))
+  row = np.concatenate([_to_u8(a, lo, hi) for a in (masked, recon, target)], axis=1)
+  return cv2.cvtColor(row, cv2.COLOR_GRAY2BGR)
