@@ -76,20 +76,13 @@ def test_optimizer_recipe():
     optimizer.build_optimizer(ml_collections.ConfigDict({**optim.to_dict(), 'name': 'sgd'}), 16, 5)
 
 
-def test_both_objectives_end_to_end(pairs, tmp_path):
+def test_pretraining_end_to_end(pairs, tmp_path):
   from xoftr_jax import training
-  result = training.train_and_evaluate(smoke_config(pairs, total_steps=3, log_every_steps=1,
-                                                    **{'eval.every_steps': 3, 'eval.max_pairs': 2}),
-                                       tmp_path / 'match')
-  assert result['step'] == 3 and np.isfinite(result['loss'])
-  assert 'val/auc@10px' in result and result['val/num_pairs'] == 2
-  assert (tmp_path / 'match' / 'checkpoints' / '3').is_dir()
-  assert (tmp_path / 'match' / 'best').is_dir()
-  events = list((tmp_path / 'match' / 'tensorboard').glob('events.out.tfevents.*'))
-  assert events and events[0].stat().st_size > 0
   result = training.train_and_evaluate(smoke_config(pairs, 'pretrain', total_steps=2,
                                                     log_every_steps=1), tmp_path / 'mim')
   assert result['step'] == 2 and np.isfinite(result['loss']) and result['loss0'] > 0
+  assert (tmp_path / 'mim' / 'checkpoints' / '2').is_dir()
+  assert list((tmp_path / 'mim' / 'tensorboard').glob('events.out.tfevents.*'))
 
 
 def test_overfitting_one_pair_lowers_the_loss(tmp_path):
@@ -169,7 +162,8 @@ def test_four_devices_equal_one_device(pairs):
 def _train_cmd(workdir, root):
   return [sys.executable, str(REPO / 'train.py'), '--config', str(REPO / 'configs' / 'cpu_smoke.py'),
           '--workdir', str(workdir), '--config.total_steps=6', '--config.checkpoint_every_steps=3',
-          '--config.eval.kind=none', '--config.eval.best_metric=', *cli_overrides(root)]
+          '--config.log_every_steps=1', '--config.eval.every_steps=6', '--config.eval.max_pairs=2',
+          *cli_overrides(root)]
 
 
 def _final_params(workdir):
@@ -180,13 +174,20 @@ def _final_params(workdir):
   return restored['state']['params']
 
 
-def test_killed_run_resumes_bit_identically(pairs, tmp_path):
+def test_train_py_end_to_end_and_bit_identical_resume_after_sigkill(pairs, tmp_path):
+  """train.py from the command line: a full 6-step run (validation, TensorBoard, last and best
+  checkpoints), and a run killed with SIGKILL after its step-3 checkpoint, then resumed."""
   full, killed = tmp_path / 'full', tmp_path / 'killed'
   # The three runs share XLA's persistent compilation cache: one compile, not three.
   env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / 'xla_cache'))
   run = lambda wd: subprocess.run(_train_cmd(wd, pairs), check=True, cwd=REPO, env=env,
                                   capture_output=True, timeout=900)
-  run(full)
+  out = run(full).stdout.decode()
+  assert 'finished: step=6' in out and 'val/auc@10px=' in out, out[-2000:]
+  assert sorted(p.name for p in (full / 'checkpoints').iterdir()) == ['3', '6']
+  assert [p.name for p in (full / 'best').iterdir()] == ['6']
+  events = list((full / 'tensorboard').glob('events.out.tfevents.*'))
+  assert events and events[0].stat().st_size > 1000      # scalars and match pictures
   proc = subprocess.Popen(_train_cmd(killed, pairs), cwd=REPO, env=env, stdout=subprocess.DEVNULL,
                           stderr=subprocess.DEVNULL)
   deadline = time.time() + 900
