@@ -1,8 +1,13 @@
 """Shared test fixtures: where ../shared is, and skipping cleanly without it."""
 import os
 import pathlib
+import tempfile
 
 import pytest
+
+# One XLA compilation cache for the session (and the subprocesses the tests
+# start): identical programs compiled by several tests are compiled once.
+os.environ.setdefault('JAX_COMPILATION_CACHE_DIR', tempfile.mkdtemp(prefix='xoftr_xla_cache_'))
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = pathlib.Path(os.environ.get('XOFTR_SHARED', REPO.parent / 'shared'))

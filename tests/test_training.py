@@ -85,21 +85,46 @@ def test_pretraining_end_to_end(pairs, tmp_path):
   assert list((tmp_path / 'mim' / 'tensorboard').glob('events.out.tfevents.*'))
 
 
-def test_overfitting_one_pair_lowers_the_loss(tmp_path):
-  from xoftr_jax import training
-  root = write_pairs(tmp_path / 'one', n=3)
-  config = smoke_config(root, total_steps=30, log_every_steps=1, batch_size=1, **{
+def one_pair_config(root, **overrides):
+  config = smoke_config(root, log_every_steps=1, batch_size=1, **{
       'eval.kind': 'none', 'eval.best_metric': '', 'optim.warmup_step': 0,
       'optim.milestones': (), 'optim.canonical_lr': 0.064})   # lr 1e-3 at batch 1
   src = config.data.train.sources.roadscene
   src.num_test = 2                                            # a single training pair ...
   src.random_swap = False                                     # ... under one fixed homography
   src.scale_range, src.perspective_range, src.rotation_range_deg = (1.1, 1.1), (0.05, 0.05), (8.0, 8.0)
+  for key, value in overrides.items():
+    config[key] = value
+  return config
+
+
+def test_overfitting_one_pair_lowers_the_loss(tmp_path):
+  from xoftr_jax import training
+  config = one_pair_config(write_pairs(tmp_path / 'one', n=3), total_steps=30)
   history = training.train_and_evaluate(config, tmp_path / 'run')['history']
   losses = [row['loss'] for row in history]
   assert len(losses) == 30
   first, last = np.mean(losses[:3]), np.mean(losses[-3:])
   assert last < 0.7 * first, (first, last)
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+  from xoftr_jax import distributed, training
+  config = one_pair_config(write_pairs(tmp_path / 'one', n=3), total_steps=5,
+                           checkpoint_every_steps=1)
+  real, calls = distributed.global_batch, []
+
+  def poisoned(local, mesh):   # the third batch carries a NaN pixel
+    calls.append(1)
+    if len(calls) == 3:
+      local = dict(local, image0=np.where(np.arange(local['image0'].size).reshape(
+          local['image0'].shape) == 0, np.nan, local['image0']).astype(np.float32))
+    return real(local, mesh)
+
+  monkeypatch.setattr(distributed, 'global_batch', poisoned)
+  with pytest.raises(training.NonFiniteLossError, match='non-finite loss .* at step 3'):
+    training.train_and_evaluate(config, tmp_path / 'run')
+  assert sorted(p.name for p in (tmp_path / 'run' / 'checkpoints').iterdir()) == ['1', '2']
 
 
 EQUIVALENCE = r'''
@@ -178,8 +203,7 @@ def test_train_py_end_to_end_and_bit_identical_resume_after_sigkill(pairs, tmp_p
   """train.py from the command line: a full 6-step run (validation, TensorBoard, last and best
   checkpoints), and a run killed with SIGKILL after its step-3 checkpoint, then resumed."""
   full, killed = tmp_path / 'full', tmp_path / 'killed'
-  # The three runs share XLA's persistent compilation cache: one compile, not three.
-  env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / 'xla_cache'))
+  env = dict(os.environ)  # with conftest's XLA cache: the three runs compile once
   run = lambda wd: subprocess.run(_train_cmd(wd, pairs), check=True, cwd=REPO, env=env,
                                   capture_output=True, timeout=900)
   out = run(full).stdout.decode()
