@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 import cv2
 import numpy as np
 
-from xoftr_jax import homography
+from xoftr_jax import homography, visualize
 from xoftr_jax.evaluation import metrics
 
 GREEN, RED = (40, 200, 40), (40, 40, 230)  # BGR.
@@ -23,56 +23,18 @@ PALETTE = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214),
            (34, 189, 188), (207, 190, 23)]
 
 
-def _bgr(image: np.ndarray) -> np.ndarray:
-  """uint8 BGR copy of a uint8 gray `[H, W]` or RGB `[H, W, 3]` image."""
-  return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR if image.ndim == 2 else cv2.COLOR_RGB2BGR)
-
-
-LINE_HEIGHT = 22
-
-
-def _put_lines(canvas: np.ndarray, lines: Sequence[str], origin=(8, 18),
-               scale: float = 0.55, colour=(255, 255, 255)) -> None:
-  """Text lines from `origin` down, one entry per line."""
-  x, y = origin
-  for line in lines:
-    cv2.putText(canvas, line, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1,
-                cv2.LINE_AA)
-    y += LINE_HEIGHT
-
-
 def draw_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
                  kpts1: np.ndarray, correct: np.ndarray,
                  text: Sequence[str] = (), max_lines: int = 400) -> np.ndarray:
-  """Side-by-side BGR picture `[T + max(H0, H1), W0 + 10 + W1, 3]`.
+  """`visualize.draw_matches` with green (correct) / red (wrong) lines, correct on top.
 
-  kpts0, kpts1: `[N, 2]` (x, y) in the given images; correct: `[N]` bool
-  (green / red lines); `text` goes on a dark band of height T above the
-  images (T = 0 without text). Above `max_lines` matches, an evenly spaced
-  subset is drawn (readability; the text carries the full counts).
+  kpts0, kpts1: `[N, 2]` (x, y) in the given images; correct: `[N]` bool;
+  `text` goes on a dark band above the images.
   """
-  a, b = _bgr(image0), _bgr(image1)
-  gap = 10
-  top = LINE_HEIGHT * len(text) + 6 if text else 0
-  canvas = np.full((top + max(a.shape[0], b.shape[0]), a.shape[1] + gap + b.shape[1], 3),
-                   255, np.uint8)
-  canvas[:top] = 40
-  canvas[top:top + a.shape[0], :a.shape[1]] = a
-  canvas[top:top + b.shape[0], a.shape[1] + gap:] = b
-  shift0 = np.array([0.0, top])
-  shift1 = np.array([a.shape[1] + gap, top])
-  subset = np.unique(np.linspace(0, len(kpts0) - 1, min(len(kpts0), max_lines)).astype(int))
   correct = np.asarray(correct, bool)
-  # Wrong matches first, so that correct ones stay visible on top.
-  for n in subset[np.argsort(correct[subset], kind='stable')]:
-    colour = GREEN if correct[n] else RED
-    p0 = tuple(int(round(v)) for v in kpts0[n] + shift0)
-    p1 = tuple(int(round(v)) for v in kpts1[n] + shift1)
-    cv2.line(canvas, p0, p1, colour, 1, cv2.LINE_AA)
-    cv2.circle(canvas, p0, 2, colour, -1, cv2.LINE_AA)
-    cv2.circle(canvas, p1, 2, colour, -1, cv2.LINE_AA)
-  _put_lines(canvas, text)
-  return canvas
+  colours = np.where(correct[:, None], np.array(GREEN), np.array(RED))
+  return visualize.draw_matches(image0, image1, kpts0, kpts1, confidence=correct.astype(float),
+                                colours=colours, text=list(text), max_lines=max_lines)
 
 
 def _write(path: str | pathlib.Path, image: np.ndarray) -> None:
