@@ -17,6 +17,18 @@ def get_config():
   # Matmul precision of the jitted model ('highest' = true float32 everywhere;
   # 'default' lets GPUs/TPUs use TF32/bf16 passes).
   model.matmul_precision = 'highest'
+  # Precision policy (inference): operand dtype of the dense layers and
+  # attention/similarity products (matmul_dtype) and of the convolutions
+  # (conv_dtype), 'float32' or 'bfloat16'. Products accumulate and come out in
+  # float32; softmaxes, normalisations and reductions stay float32. XLA:CPU
+  # has no bfloat16 convolution kernel (it converts back to float32, so only
+  # the rounding remains): on CPU use matmul_dtype='bfloat16' alone.
+  model.matmul_dtype = 'float32'
+  model.conv_dtype = 'float32'
+  # Inference: the fine stage runs on the used match slots only, this many
+  # slots per pair at a time (a loop whose trip count follows the number of
+  # coarse matches). 0: all `max_matches` slots in one batch (static cost).
+  model.fine_chunk = 128
 
   model.resnet = ml_collections.ConfigDict()
   model.resnet.initial_dim = 128
@@ -43,6 +55,10 @@ def get_config():
   # mask). Candidates beyond it are dropped lowest-confidence first and counted
   # in the `num_overflow` output.
   model.match_coarse.max_matches = 1024
+  # Inference: the row / column statistics of the L x S similarity are
+  # computed in blocks of this many rows (a streaming pass, memory B x
+  # row_chunk x S instead of B x L x S; same matches). 0: the dense matrix.
+  model.match_coarse.row_chunk = 128
 
   model.fine = ml_collections.ConfigDict()
   model.fine.dsmax_temperature = 0.1
@@ -67,5 +83,10 @@ def get_config():
   pre = config.preprocess = ml_collections.ConfigDict()
   pre.resize = 640
   pre.df = 8
+  # Size bucketing in the API: both images of a pair are zero-padded to a common
+  # size rounded up to a multiple of this (the padding takes no part in the
+  # matching), so a stream of sizes compiles once per bucket. 0: no padding,
+  # one compilation per distinct pair of sizes.
+  pre.bucket = 128
 
   return config

@@ -4,6 +4,13 @@ Pre-processing follows the official test code: gray, longer side resized to
 `config.preprocess.resize` (0 or None keeps the native size), both sides then
 floored to a multiple of `config.preprocess.df` (8), `/ 255`. Keypoints come
 back in the ORIGINAL image's pixels, (x, y).
+
+Size bucketing (`config.preprocess.bucket`): both images of a pair are
+zero-padded at the bottom/right to a common size rounded up to a multiple of
+`bucket` and matched with their valid sizes (`XoFTR.__call__(size0=, size1=)`,
+which makes the padding take no part), so a stream of differently sized images
+compiles once per bucket instead of once per size; the matches equal those of
+the un-padded images up to float rounding.
 """
 from __future__ import annotations
 
@@ -84,6 +91,12 @@ def resize_for_model(image: np.ndarray, resize: int | None, df: int):
   return out, np.array([w / w_new, h / h_new], np.float32)
 
 
+def bucket_shape(shape0, shape1, multiple: int) -> tuple[int, int]:
+  """The common padded (H, W) of two `(h, w)` images: the larger sides rounded up to `multiple`."""
+  up = lambda n: -(-n // multiple) * multiple
+  return up(max(shape0[0], shape1[0])), up(max(shape0[1], shape1[1]))
+
+
 def config_for_weights(path) -> ml_collections.ConfigDict:
   """The config stored in a project `.npz`, else `configs/xoftr_default.py`."""
   stored = checkpoint.load(path)[1] if pathlib.Path(path).suffix == '.npz' else None
@@ -93,14 +106,24 @@ def config_for_weights(path) -> ml_collections.ConfigDict:
 class Matcher:
   """A jit-compiled XoFTR matcher with loaded weights.
 
-  One compilation per distinct pair of input shapes (batch 1).
+  One compilation per distinct pair of (bucketed) input shapes, batch 1;
+  `compiled_shapes` lists them.
   """
 
   def __init__(self, variables, config: ml_collections.ConfigDict):
     self.config = config
     self.net = model_lib.build(config)
     self.variables = jax.device_put(variables)
-    self._forward = jax.jit(lambda v, a, b, s0, s1: self.net.apply(v, a, b, scale0=s0, scale1=s1))
+    bucket = config.preprocess.get('bucket', 0)
+    if bucket and bucket % config.preprocess.df:
+      raise ValueError(f'preprocess.bucket={bucket} must be a multiple of preprocess.df='
+                       f'{config.preprocess.df} (or 0: no bucketing)')
+    self.bucket = bucket
+    self.compiled_shapes = set()
+    self._forward = jax.jit(
+        lambda v, a, b, s0, s1, n0, n1: self.net.apply(v, a, b, scale0=s0, scale1=s1, size0=n0,
+                                                         size1=n1),
+        compiler_options=model_lib.compiler_options())
 
   @classmethod
   def from_checkpoint(cls, path, config: ml_collections.ConfigDict | str | None = None) -> 'Matcher':
@@ -134,7 +157,13 @@ class Matcher:
     candidates that did not fit in `max_matches` slots; 0 normally)."""
     x0, s0, _ = self.prepare(image0)
     x1, s1, _ = self.prepare(image1)
-    out = self._forward(self.variables, jnp.asarray(x0), jnp.asarray(x1), s0, s1)
+    sizes = None, None
+    if self.bucket:
+      h, w = bucket_shape(x0.shape[1:3], x1.shape[1:3], self.bucket)
+      sizes = tuple(np.array([x.shape[1:3]], np.int32) for x in (x0, x1))
+      x0, x1 = (np.pad(x, ((0, 0), (0, h - x.shape[1]), (0, w - x.shape[2]), (0, 0))) for x in (x0, x1))
+    self.compiled_shapes.add((x0.shape, x1.shape))
+    out = self._forward(self.variables, jnp.asarray(x0), jnp.asarray(x1), s0, s1, *sizes)
     valid = np.asarray(out.valid[0])
     overflow = int(out.coarse.num_overflow[0])
     if overflow:

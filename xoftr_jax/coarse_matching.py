@@ -18,6 +18,8 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from xoftr_jax.layers import dense
+
 INF = 1e9
 
 
@@ -56,6 +58,53 @@ def axis_stats(sim: jax.Array, axis: int) -> AxisStats:
   arg = jnp.argmax(sim, axis=axis).astype(jnp.int32)
   norm = jnp.sum(jnp.exp(sim - jnp.expand_dims(mx, axis)), axis=axis)
   return AxisStats(mx, arg, norm)
+
+
+def masked_similarity(f0: jax.Array, f1: jax.Array, mask0: jax.Array, mask1: jax.Array,
+                      temperature: float) -> jax.Array:
+  """`f0 [B, L, C] . f1 [B, S, C] / temperature` -> `[B, L, S]`, padding set to `-1e9`."""
+  sim = jnp.einsum('nlc,nsc->nls', f0, f1) / temperature
+  return jnp.where(mask0[:, :, None] & mask1[:, None, :], sim, -INF)
+
+
+def streaming_axis_stats(f0: jax.Array, f1: jax.Array, mask0: jax.Array, mask1: jax.Array,
+                         temperature: float, chunk: int) -> tuple[AxisStats, AxisStats]:
+  """`(axis_stats(sim, 2), axis_stats(sim, 1))` without holding the `[B, L, S]` matrix.
+
+  A pass over blocks of `chunk` rows of `sim = masked_similarity(...)`: each
+  block gives its rows' statistics and merges its column statistics into a
+  running (max, argmax, normaliser) as an online softmax does
+  (`norm = norm * exp(old_max - new_max) + ...`). Earlier blocks win ties, as
+  in the dense `argmax`. The results equal the dense ones up to float
+  rounding (a block product may round differently from the full product, and
+  the normalisers are summed in another order). Memory: one `[B, chunk, S]`
+  block at a time.
+  """
+  b, l, c = f0.shape
+  num = -(-l // chunk)
+  pad = num * chunk - l
+  blocks = lambda a: jnp.moveaxis(jnp.pad(a, ((0, 0), (0, pad)) + ((0, 0),) * (a.ndim - 2))
+                                  .reshape((b, num, chunk) + a.shape[2:]), 1, 0)
+  real = (jnp.arange(num * chunk) < l).reshape(num, 1, chunk, 1)
+  starts = jnp.arange(num, dtype=jnp.int32) * chunk
+
+  def block(cols, xs):
+    f0_blk, mask0_blk, real_blk, start = xs
+    sim = masked_similarity(f0_blk, f1, mask0_blk, mask1, temperature)
+    rows = axis_stats(sim, 2)
+    # Padding rows (beyond L) take no part in the column statistics.
+    blk = axis_stats(jnp.where(real_blk, sim, -jnp.inf), 1)
+    new_max = jnp.maximum(cols.max, blk.max)
+    merged = AxisStats(new_max, jnp.where(blk.max > cols.max, blk.argmax + start, cols.argmax),
+                       cols.norm * jnp.exp(cols.max - new_max) + blk.norm * jnp.exp(blk.max - new_max))
+    return merged, rows
+
+  s = f1.shape[1]
+  init = AxisStats(jnp.full((b, s), -jnp.inf, f1.dtype), jnp.zeros((b, s), jnp.int32),
+                   jnp.zeros((b, s), f1.dtype))
+  cols, rows = jax.lax.scan(block, init, (blocks(f0), blocks(mask0), real, starts))
+  rows = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1).reshape(b, num * chunk)[:, :l], rows)
+  return rows, cols
 
 
 def valid_extent(mask: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -143,12 +192,18 @@ class CoarseMatching(nn.Module):
 
   @nn.compact
   def __call__(self, feat0: jax.Array, feat1: jax.Array, mask0: jax.Array,
-               mask1: jax.Array) -> jax.Array:
+               mask1: jax.Array, row_chunk: int = 0):
     """feat0 `[B, L, C]`, feat1 `[B, S, C]`, masks bool `[B, L]`, `[B, S]`
     -> similarity `[B, L, S]` with padding set to `-1e9` (not -inf: fully padded
-    rows give a uniform softmax, as in the official code)."""
-    proj = nn.Dense(self.d_model, use_bias=True, name='final_proj')
+    rows give a uniform softmax, as in the official code).
+
+    With `row_chunk > 0` returns instead its `(rows, cols)` `AxisStats`,
+    computed by `streaming_axis_stats` in blocks of `row_chunk` rows.
+    """
+    proj = dense(self.d_model, 'final_proj', use_bias=True)
     f0, f1 = proj(feat0), proj(feat1)
     f0, f1 = f0 / f0.shape[-1] ** 0.5, f1 / f1.shape[-1] ** 0.5
-    sim = jnp.einsum('nlc,nsc->nls', f0, f1) / self.temperature
-    return jnp.where(mask0[:, :, None] & mask1[:, None, :], sim, -INF)
+    if row_chunk:
+      return streaming_axis_stats(f0, f1, mask0, mask1, self.temperature, row_chunk)
+    return masked_similarity(f0, f1, mask0, mask1, self.temperature)
+

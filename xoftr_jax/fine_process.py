@@ -52,7 +52,7 @@ class SwinPosEmbMLP(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     size = int(round(x.shape[1] ** 0.5))
-    pos = nn.relu(nn.Dense(512, name='pos_mlp_0')(window_grid(size)))
+    pos = nn.relu(dense(512, 'pos_mlp_0', use_bias=True)(window_grid(size)))
     return x + dense(self.dim, 'pos_mlp_2')(pos)
 
 
@@ -70,7 +70,7 @@ class VanillaAttention(nn.Module):
     attn = jnp.einsum('mlhd,mshd->mhls', q, kv[:, :, 0]) * d ** -0.5
     attn = jax.nn.softmax(attn, axis=-1)
     out = jnp.einsum('mhls,mshd->mlhd', attn, kv[:, :, 1]).reshape(m, n, self.dim)
-    return nn.Dense(self.dim, name='merge')(out)
+    return dense(self.dim, 'merge', use_bias=True)(out)
 
 
 class CrossBidirectionalAttention(nn.Module):

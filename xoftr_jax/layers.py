@@ -5,11 +5,66 @@ epsilon (1e-5 vs 1e-6) and its variance formula, and BatchNorm's running
 variance (PyTorch updates it with the *unbiased* batch variance and uses a
 momentum of 0.1 on the new value). The modules here follow PyTorch.
 """
+import contextlib
+import contextvars
 from typing import Optional
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+# Operand dtypes of the matmuls and convolutions being traced (None: as given,
+# float32); set by `precision_policy`.
+_MATMUL_DTYPE = contextvars.ContextVar('xoftr_matmul_dtype', default=None)
+_CONV_DTYPE = contextvars.ContextVar('xoftr_conv_dtype', default=None)
+
+
+def _dtype(name: Optional[str]):
+  if name in (None, 'float32'):
+    return None
+  if name != 'bfloat16':
+    raise ValueError(f"compute dtypes are 'float32' or 'bfloat16', got {name!r}")
+  return jnp.bfloat16
+
+
+@contextlib.contextmanager
+def precision_policy(matmul_dtype: Optional[str] = None, conv_dtype: Optional[str] = None):
+  """While tracing inside it, `dense` (matmul_dtype) and `conv` (conv_dtype)
+  layers cast their operands to 'bfloat16' and return float32 (float32
+  accumulation). Everything else stays float32: softmaxes, normalisations,
+  sums, and the attention / similarity products (batched contractions, a small
+  share of the FLOPs, and on CPU XLA's batched-dot kernel has no bfloat16).
+  None / 'float32': plain float32.
+  """
+  tokens = _MATMUL_DTYPE.set(_dtype(matmul_dtype)), _CONV_DTYPE.set(_dtype(conv_dtype))
+  try:
+    yield
+  finally:
+    _MATMUL_DTYPE.reset(tokens[0])
+    _CONV_DTYPE.reset(tokens[1])
+
+
+def _cast(var, *operands):
+  dtype = var.get()
+  return operands if dtype is None else tuple(o.astype(dtype) for o in operands)
+
+
+def mixed_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None,
+                      **kwargs):
+  """`lax.dot_general` under `precision_policy` (the `nn.Dense` hook)."""
+  if _MATMUL_DTYPE.get() is not None:
+    lhs, rhs = _cast(_MATMUL_DTYPE, lhs, rhs)
+    preferred_element_type = jnp.float32
+  return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision,
+                             preferred_element_type=preferred_element_type, **kwargs)
+
+
+def mixed_conv_general_dilated(lhs, rhs, *args, **kwargs):
+  """`lax.conv_general_dilated` under `precision_policy` (the `nn.Conv` hook)."""
+  if _CONV_DTYPE.get() is not None:
+    lhs, rhs = _cast(_CONV_DTYPE, lhs, rhs)
+    kwargs['preferred_element_type'] = jnp.float32
+  return jax.lax.conv_general_dilated(lhs, rhs, *args, **kwargs)
 
 
 def layer_norm(name: str) -> nn.LayerNorm:
@@ -18,7 +73,7 @@ def layer_norm(name: str) -> nn.LayerNorm:
 
 
 def dense(features: int, name: str, use_bias: bool = False) -> nn.Dense:
-  return nn.Dense(features, use_bias=use_bias, name=name)
+  return nn.Dense(features, use_bias=use_bias, name=name, dot_general=mixed_dot_general)
 
 
 def conv(features: int, kernel: int, name: str, stride: int = 1,
@@ -27,7 +82,7 @@ def conv(features: int, kernel: int, name: str, stride: int = 1,
   pad = kernel // 2
   return nn.Conv(features, (kernel, kernel), strides=(stride, stride),
                  padding=((pad, pad), (pad, pad)), feature_group_count=groups,
-                 use_bias=False, name=name)
+                 use_bias=False, name=name, conv_general_dilated=mixed_conv_general_dilated)
 
 
 class BatchNorm(nn.Module):
@@ -82,6 +137,6 @@ class Mlp(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
-    x = nn.Dense(self.hidden, name='fc1')(x)
+    x = dense(self.hidden, 'fc1', use_bias=True)(x)
     x = nn.gelu(x, approximate=False)
-    return nn.Dense(self.out, name='fc2')(x)
+    return dense(self.out, 'fc2', use_bias=True)(x)

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import ml_collections
 
 from xoftr_jax import coarse_matching as cm
+from xoftr_jax import layers
 from xoftr_jax.backbone import ResNet82, normalize_image
 from xoftr_jax.coarse_transformer import LocalFeatureTransformer
 from xoftr_jax.fine_matching import FineMatches, FineSubMatching
@@ -67,6 +68,14 @@ def check_inputs(image0, image1, mask0, mask1, coarse_stride: int):
                        f'W/{coarse_stride}], got {tuple(mask.shape)}')
 
 
+def valid_region(image: jax.Array, size: jax.Array) -> jax.Array:
+  """`[B, H, W, 1]` bool: True in the top-left `size [B, 2]` (h, w) of each image."""
+  size = jnp.asarray(size)
+  rows = jnp.arange(image.shape[1])[None, :, None] < size[:, 0, None, None]
+  cols = jnp.arange(image.shape[2])[None, None, :] < size[:, 1, None, None]
+  return (rows & cols)[..., None]
+
+
 class XoFTR(nn.Module):
   """XoFTR; `config` is the `config.model` node of `configs/xoftr_default.py`."""
   config: Any
@@ -84,21 +93,25 @@ class XoFTR(nn.Module):
     self.fine_matching = FineSubMatching(c.resnet.block_dims[0], c.fine_window_size,
                                          c.fine.dsmax_temperature, c.fine.thr)
 
-  def extract(self, image0, image1, train: bool = False):
+  def extract(self, image0, image1, train: bool = False, pixel_masks=None):
     """Normalised images -> (feat_c, feat_m, feat_f) per image (NHWC).
 
     Same-size images go through ONE batched backbone (BatchNorm in training
     sees both), different sizes through two, as in the official forward.
+    pixel_masks: optional `[B, H, W, 1]` valid regions of zero-padded images
+    (see `__call__`'s `size0`), or None.
     """
-    norm0, norm1 = normalize_image(image0), normalize_image(image1)
+    pm0, pm1 = pixel_masks or (None, None)
+    norm0, norm1 = normalize_image(image0, mask=pm0), normalize_image(image1, mask=pm1)
     self.sow('intermediates', 'image0_norm', norm0)
     self.sow('intermediates', 'image1_norm', norm1)
     if image0.shape == image1.shape:
       b = image0.shape[0]
-      feats = self.backbone(jnp.concatenate([norm0, norm1], axis=0), train)
+      both = None if pm0 is None else jnp.concatenate([pm0, pm1], axis=0)
+      feats = self.backbone(jnp.concatenate([norm0, norm1], axis=0), train, both)
       feats0, feats1 = tuple(f[:b] for f in feats), tuple(f[b:] for f in feats)
     else:
-      feats0, feats1 = self.backbone(norm0, train), self.backbone(norm1, train)
+      feats0, feats1 = self.backbone(norm0, train, pm0), self.backbone(norm1, train, pm1)
     for n, feats in ((0, feats0), (1, feats1)):
       for name, f in zip('cmf', feats):
         self.sow('intermediates', f'feat_{name}{n}', f)
@@ -122,16 +135,34 @@ class XoFTR(nn.Module):
   def __call__(self, image0: jax.Array, image1: jax.Array,
                mask0: Optional[jax.Array] = None, mask1: Optional[jax.Array] = None,
                scale0: Optional[jax.Array] = None, scale1: Optional[jax.Array] = None,
-               max_matches: Optional[int] = None) -> XoFTROutput:
+               max_matches: Optional[int] = None, size0: Optional[jax.Array] = None,
+               size1: Optional[jax.Array] = None) -> XoFTROutput:
     """Inference. image0 `[B, H0, W0, 1]`, image1 `[B, H1, W1, 1]` floats in [0, 1];
     mask0/1 optional coarse validity `[B, H/8, W/8]` (True = valid); scale0/1
-    optional `[B, 2]` (w, h) factors applied to the keypoints."""
+    optional `[B, 2]` (w, h) factors applied to the keypoints.
+
+    size0/1 (size bucketing): optional `[B, 2]` int (h, w), multiples of 8, of
+    images zero-padded at the bottom/right. The padding then takes no part at
+    all: normalisation over the valid pixels, zero features outside at every
+    scale, coarse masks from the sizes, so the matches equal those of the
+    un-padded images up to float rounding. Exclusive with mask0/1 (whose
+    official semantics normalise over the padding too).
+    """
     c = self.config
     stride_c, stride_f = c.resolution
     check_inputs(image0, image1, mask0, mask1, stride_c)
     k = max_matches or c.match_coarse.max_matches
-    with jax.default_matmul_precision(c.matmul_precision):
-      (fc0, fm0, ff0), (fc1, fm1, ff1) = self.extract(image0, image1)
+    pixel_masks = None
+    if (size0 is None) != (size1 is None):
+      raise ValueError('give both size0 and size1 or neither')
+    if size0 is not None:
+      if mask0 is not None:
+        raise ValueError('give either coarse masks (mask0/1) or valid sizes (size0/1), not both')
+      pixel_masks = tuple(valid_region(img, size) for img, size in ((image0, size0), (image1, size1)))
+      mask0, mask1 = (pm[:, ::stride_c, ::stride_c, 0] for pm in pixel_masks)
+    with jax.default_matmul_precision(c.matmul_precision), layers.precision_policy(
+        c.get('matmul_dtype', 'float32'), c.get('conv_dtype', 'float32')):
+      (fc0, fm0, ff0), (fc1, fm1, ff1) = self.extract(image0, image1, pixel_masks=pixel_masks)
       b, h0c, w0c, _ = fc0.shape
       _, h1c, w1c, _ = fc1.shape
       if mask0 is None:
@@ -141,19 +172,38 @@ class XoFTR(nn.Module):
       flat0, flat1 = mask0.reshape(b, -1), mask1.reshape(b, -1)
       t0, t1 = self.transform(fc0, fc1, flat0, flat1)
 
-      sim = self.coarse_matching(t0, t1, flat0, flat1)
-      self.sow('intermediates', 'sim_matrix', sim)
       mc = c.match_coarse
-      cand = cm.select_candidates(cm.axis_stats(sim, 2), cm.axis_stats(sim, 1), mc.thr,
-                                  mc.border_rm, w0c, w1c, cm.valid_extent(mask0),
-                                  cm.valid_extent(mask1))
+      # Capturing intermediates (parity, debugging) or initialising takes the
+      # plain path: the dense similarity and every fine slot in one batch.
+      plain = self.is_mutable_collection('intermediates') or self.is_mutable_collection('params')
+      row_chunk = mc.get('row_chunk', 0)   # absent from configs stored before it existed
+      if row_chunk and not plain:
+        rows, cols = self.coarse_matching(t0, t1, flat0, flat1, row_chunk=row_chunk)
+      else:
+        sim = self.coarse_matching(t0, t1, flat0, flat1)
+        self.sow('intermediates', 'sim_matrix', sim)
+        rows, cols = cm.axis_stats(sim, 2), cm.axis_stats(sim, 1)
+      cand = cm.select_candidates(rows, cols, mc.thr, mc.border_rm, w0c, w1c,
+                                  cm.valid_extent(mask0), cm.valid_extent(mask1))
       coarse = cm.keep_top_k(*cand, k)
 
-      b_ids = jnp.repeat(jnp.arange(b, dtype=jnp.int32), k)
-      maps = lambda t, fc: t.reshape(fc.shape)
-      fine_f0, fine_f1 = self.fine_process(
-          (maps(t0, fc0), fc0, fm0, ff0), (maps(t1, fc1), fc1, fm1, ff1),
-          b_ids, coarse.i_ids.reshape(-1), coarse.j_ids.reshape(-1), (w0c, w1c))
+      map0, map1 = t0.reshape(fc0.shape), t1.reshape(fc1.shape)
+      if pixel_masks is not None:   # padded tokens are not zero after the transformer
+        map0, map1 = map0 * mask0[..., None], map1 * mask1[..., None]
+      feats0, feats1 = (map0, fc0, fm0, ff0), (map1, fc1, fm1, ff1)
+
+      def windows(mdl, i_ids, j_ids):
+        """Fine-process windows of slots `[B, n]` -> `[B * n, WW, D0]` per image."""
+        b_ids = jnp.repeat(jnp.arange(b, dtype=jnp.int32), i_ids.shape[1])
+        return mdl.fine_process(feats0, feats1, b_ids, i_ids.reshape(-1), j_ids.reshape(-1),
+                                (w0c, w1c))
+
+      chunk = c.get('fine_chunk', 0)
+      if chunk and chunk < k and not plain:
+        fine_f0, fine_f1 = _chunked_windows(self, windows, coarse, chunk,
+                                            (c.fine_window_size ** 2, c.resnet.block_dims[0]))
+      else:
+        fine_f0, fine_f1 = windows(self, coarse.i_ids, coarse.j_ids)
       self.sow('intermediates', 'win_f0_out', fine_f0)
       self.sow('intermediates', 'win_f1_out', fine_f1)
       fine = self.fine_matching(fine_f0, fine_f1, coarse.valid.reshape(-1))
@@ -177,6 +227,56 @@ class XoFTR(nn.Module):
         confidence=jnp.where(valid, fine.confidence, 0.0), valid=valid,
         keypoints0_c=xy0 * scale_c * s0, keypoints1_c=xy1 * scale_c * s1,
         coarse=coarse, fine=fine)
+
+
+def _chunked_windows(mdl: XoFTR, windows, coarse: cm.CoarseMatches, chunk: int, shape):
+  """`windows(mdl, i_ids, j_ids)` over the used slots only, `chunk` slots per pair at a time.
+
+  Valid slots come first in every pair (`keep_top_k`), so a `while_loop` runs
+  `ceil(max_b valid_b / chunk)` chunks: the fine-stage cost follows the number
+  of matches, not `K`. Unused slots hold zero features (their fine outputs
+  are meaningless and masked by `valid`). shape: `(WW, D0)` of one window.
+  """
+  b, k = coarse.i_ids.shape
+  num_chunks = -(-jnp.max(jnp.sum(coarse.valid, axis=1)) // chunk)
+  zeros = jnp.zeros((b, k) + tuple(shape), jnp.float32)
+
+  def body(mdl, carry):
+    n, out0, out1 = carry
+    start = jnp.minimum(n * chunk, k - chunk)   # the last chunk may overlap the one before
+    take = lambda a: jax.lax.dynamic_slice_in_dim(a, start, chunk, axis=1)
+    put = lambda out, f: jax.lax.dynamic_update_slice_in_dim(
+        out, f.reshape((b, chunk) + f.shape[1:]), start, axis=1)
+    f0, f1 = windows(mdl, take(coarse.i_ids), take(coarse.j_ids))
+    return n + 1, put(out0, f0), put(out1, f1)
+
+  _, out0, out1 = nn.while_loop(lambda mdl, carry: carry[0] < num_chunks, body, mdl,
+                                (jnp.int32(0), zeros, zeros))
+  flat = lambda a: a.reshape((b * k,) + a.shape[2:])
+  return flat(out0), flat(out1)
+
+
+# XLA:CPU gives convolutions to YNNPACK by default; its own (Eigen) kernels run
+# this backbone's convolutions faster (the stride-2 ones about 3x), while
+# YNNPACK keeps the dots (its bfloat16 dots are about 4x its float32 ones).
+_CPU_COMPILER_OPTIONS = {'xla_cpu_experimental_ynn_fusion_type': 'LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT'}
+
+
+@functools.cache
+def _cpu_options_supported() -> bool:
+  try:
+    jax.jit(lambda x: x + 1).lower(jnp.zeros(1)).compile(compiler_options=_CPU_COMPILER_OPTIONS)
+  except (jax.errors.JaxRuntimeError, ValueError, RuntimeError):   # an XLA without the option
+    return False
+  return True
+
+
+def compiler_options(backend: Optional[str] = None) -> dict:
+  """XLA options for `jax.jit(..., compiler_options=...)` of the model on `backend`
+  (default: JAX's default backend); empty where there is nothing to set."""
+  if (backend or jax.default_backend()) != 'cpu' or not _cpu_options_supported():
+    return {}
+  return dict(_CPU_COMPILER_OPTIONS)
 
 
 def build(config: ml_collections.ConfigDict) -> XoFTR:
