@@ -17,8 +17,10 @@ import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from xoftr_jax.layers import dense
+from xoftr_jax.supervision import gt_match_ids
 
 INF = 1e9
 
@@ -207,3 +209,131 @@ class CoarseMatching(nn.Module):
       return streaming_axis_stats(f0, f1, mask0, mask1, self.temperature, row_chunk)
     return masked_similarity(f0, f1, mask0, mask1, self.temperature)
 
+
+# ------------------------------------------------------------------ training
+#
+# The official training path (`get_coarse_match_training`) selects with the
+# dense masks (ties included), then feeds the fine stage `num_matches_train`
+# windows: a random subset of the predictions padded with ground-truth matches.
+# Here the number of fine slots is static (`num_train_slots`, an upper bound
+# computed from the shapes); the official count `num_train_matches` is computed
+# in-graph and the slots beyond it are marked invalid.
+
+
+@flax.struct.dataclass
+class TrainingMatches:
+  """The fine-stage windows of a training step, `[M']` slots (M' static).
+
+  b_ids, i_ids, j_ids: pair and cells; valid: slot in use (the first
+  `num_train` slots, in the official order: sampled predictions, then GT pads);
+  is_gt_pad: the slot is a ground-truth pad (official `gt_mask`); confidence:
+  max(conf_0_to_1, conf_1_to_0) of a prediction, 0 for pads and unused slots;
+  num_pred: predicted matches before sampling; num_train: the official
+  `num_matches_train` (scalars).
+  """
+  b_ids: jax.Array
+  i_ids: jax.Array
+  j_ids: jax.Array
+  valid: jax.Array
+  is_gt_pad: jax.Array
+  confidence: jax.Array
+  num_pred: jax.Array
+  num_train: jax.Array
+
+
+def training_selection(conf_0_to_1, conf_1_to_0, thr: float, border_rm: int, width0: int,
+                       width1: int, extent0, extent1) -> jax.Array:
+  """The official dense training selection `[B, L, S]` bool.
+
+  `(c01 > thr & c01 == row max) | (c10 > thr & c10 == column max)`, border
+  cells removed (relative to the valid extents `(h, w)` `[B]`). Unlike
+  `select_candidates` every tied maximum is kept, as officially.
+  """
+  rows = (conf_0_to_1 > thr) & (conf_0_to_1 == conf_0_to_1.max(axis=2, keepdims=True))
+  cols = (conf_1_to_0 > thr) & (conf_1_to_0 == conf_1_to_0.max(axis=1, keepdims=True))
+  b, l, s = conf_0_to_1.shape
+  cells0 = jnp.broadcast_to(jnp.arange(l), (b, l))
+  cells1 = jnp.broadcast_to(jnp.arange(s), (b, s))
+  inside0 = _inside_border(cells0, width0, *extent0, border_rm)
+  inside1 = _inside_border(cells1, width1, *extent1, border_rm)
+  return (rows | cols) & inside0[:, :, None] & inside1[:, None, :]
+
+
+def _times_percent(num, percent: float):
+  """`int(num * percent)` with the float32 product of the official tensor code."""
+  return jnp.floor(jnp.asarray(num, jnp.float32) * jnp.float32(percent)).astype(jnp.int32)
+
+
+def num_train_slots(batch: int, l: int, s: int, percent: float, has_mask: bool) -> int:
+  """Static number of fine slots: the official count for unpadded inputs.
+
+  Without masks the official `num_candidates_max = B * max(L, S)`; with masks
+  it is `sum_b min(h0 w0, h1 w1)` of the valid extents, at most `B * min(L, S)`.
+  """
+  bound = batch * (min(l, s) if has_mask else max(l, s))
+  if has_mask:   # the official product is a float32 tensor
+    return int(np.floor(np.float32(bound) * np.float32(percent)))
+  return int(bound * percent)
+
+
+def num_train_matches(mask0, mask1, percent: float):
+  """The official `num_matches_train` (int32 scalar) for coarse masks `[B, h, w]`."""
+  h0, w0 = valid_extent(mask0)
+  h1, w1 = valid_extent(mask1)
+  return _times_percent(jnp.sum(jnp.minimum(h0 * w0, h1 * w1)), percent)
+
+
+def _fill_draws(draws, num_slots: int, name: str):
+  draws = jnp.asarray(draws, jnp.int32).reshape(-1)
+  if draws.shape[0] > num_slots:
+    raise ValueError(f'{name} has {draws.shape[0]} entries, more than the {num_slots} fine slots')
+  return jnp.zeros(num_slots, jnp.int32).at[:draws.shape[0]].set(draws)
+
+
+def sample_training_matches(selection, conf_0_to_1, conf_1_to_0, conf_matrix_gt, spv_num_ids,
+                            num_train, num_slots: int, pad_min: int, rng=None,
+                            pred_indices=None, gt_pad_indices=None) -> TrainingMatches:
+  """The official prediction sampling and GT padding with static shapes.
+
+  Predictions are the entries of `selection` `[B, L, S]` in the official
+  `nonzero` (b, i, j) order, GT pads those of `conf_matrix_gt`. With
+  `n_pred <= num_train - pad_min` all predictions are kept, else
+  `num_train - pad_min` are drawn with replacement; then
+  `max(num_train - n_pred, pad_min)` GT entries are drawn with replacement
+  from `spv_num_ids` (the official list length). `pred_indices` /
+  `gt_pad_indices` (1-D, at most `num_slots` long) replace the two draws, e.g.
+  the official ones recorded in a fixture; otherwise `rng` draws them.
+
+  Deviation: the official code asserts `pad_min < num_train`; here a smaller
+  `num_train` (heavily padded batches) gives `pad_min` GT pads and no prediction.
+  """
+  if num_slots <= pad_min:
+    raise ValueError(f'{num_slots} fine slots (train_coarse_percent x the candidate count) must '
+                     f'exceed train_pad_num_gt_min={pad_min}; use larger images or a smaller '
+                     'train_pad_num_gt_min')
+  if (pred_indices is None or gt_pad_indices is None) and rng is None:
+    raise ValueError('give rng, or both pred_indices and gt_pad_indices')
+  n_pred = jnp.sum(selection, dtype=jnp.int32)
+  keep_all = n_pred <= num_train - pad_min
+  n_keep = jnp.where(keep_all, n_pred, jnp.maximum(num_train - pad_min, 0))
+  n_gt = jnp.maximum(num_train - n_pred, pad_min)
+  slot = jnp.arange(num_slots, dtype=jnp.int32)
+  if pred_indices is None:
+    rng_pred, rng_gt = jax.random.split(rng)
+    pred_draw = jax.random.randint(rng_pred, (num_slots,), 0, jnp.maximum(n_pred, 1))
+    gt_draw = jax.random.randint(rng_gt, (num_slots,), 0, spv_num_ids)
+  else:
+    pred_draw = _fill_draws(pred_indices, num_slots, 'pred_indices')
+    gt_draw = _fill_draws(gt_pad_indices, num_slots, 'gt_pad_indices')
+  pred_k = jnp.where(keep_all, slot, pred_draw)
+  gt_k = gt_draw[jnp.clip(slot - n_keep, 0, num_slots - 1)]
+  is_pred = slot < n_keep
+  valid = slot < jnp.minimum(n_keep + n_gt, num_slots)
+  is_gt = valid & ~is_pred
+  pred_ids = gt_match_ids(selection, pred_k)
+  gt_ids = gt_match_ids(conf_matrix_gt, gt_k)
+  b_ids, i_ids, j_ids = (jnp.where(is_pred, p, jnp.where(is_gt, g, 0)).astype(jnp.int32)
+                         for p, g in zip(pred_ids, gt_ids))
+  conf = jnp.maximum(conf_0_to_1[b_ids, i_ids, j_ids], conf_1_to_0[b_ids, i_ids, j_ids])
+  return TrainingMatches(b_ids, i_ids, j_ids, valid, is_gt, jnp.where(is_pred, conf, 0.0),
+                         n_pred, jnp.asarray(num_train, jnp.int32))

@@ -28,6 +28,56 @@ class FineMatches:
   subpixel_raw: jax.Array
 
 
+@flax.struct.dataclass
+class FineTrainMatches:
+  """Training-mode fine matches: one slot per (window m, image0 token i), `[M, WW]`.
+
+  conf_matrix `[M, WW, WW]` (with the official fallback override); valid:
+  row i of window m gives a match; token1: its image1 token (the first tied
+  maximum of the row); confidence; subpixel0/1 `[M, WW, 2]`: the sub-pixel
+  refinement `tanh * 0.5` (differentiable) of the image0 token i and of
+  token1; subpixel_raw `[M, WW, 4]`.
+  """
+  conf_matrix: jax.Array
+  valid: jax.Array
+  token1: jax.Array
+  confidence: jax.Array
+  subpixel0: jax.Array
+  subpixel1: jax.Array
+  subpixel_raw: jax.Array
+
+
+def train_matches(conf, feat0, feat1, window_valid, thr: float,
+                  subpixel_mlp) -> FineTrainMatches:
+  """The official training-mode `get_fine_sub_match` (denser=False), static shapes.
+
+  mask = conf > thr over all windows (if nothing passes: entry (0, 0, 0) of
+  the first valid window is forced to 1, in the mask and in conf, as the
+  official in-place override; the gradient is unaffected by that override);
+  mask &= conf == window max; every ROW i with a True gives one match at its
+  first True j. Ties (several entries at the window maximum) therefore give
+  several matches per window, as officially. The selection carries no gradient.
+  """
+  m, ww, _ = conf.shape
+  valid = window_valid[:, None, None]
+  mask = (conf > thr) & valid
+  fallback = ~jnp.any(mask) & jnp.any(window_valid)
+  first = jnp.argmax(window_valid)
+  forced = (fallback & (jnp.arange(m) == first))[:, None, None] & (
+      jnp.arange(ww * ww).reshape(1, ww, ww) == 0)
+  mask = mask | forced
+  conf = conf + jax.lax.stop_gradient(jnp.where(forced, 1.0 - conf, 0.0))
+  mask = mask & (conf == jnp.max(conf, axis=(1, 2), keepdims=True))
+  row_valid = jnp.any(mask, axis=2)
+  token1 = jnp.argmax(mask, axis=2).astype(jnp.int32)                # [M, WW]
+  confidence = jnp.take_along_axis(conf, token1[..., None], axis=2)[..., 0]
+  feat1_rows = jnp.take_along_axis(feat1, token1[..., None], axis=1)  # [M, WW, C]
+  raw = subpixel_mlp(jnp.concatenate([feat0, feat1_rows], -1))
+  sub = jnp.tanh(raw) * 0.5
+  return FineTrainMatches(conf, row_valid, token1, jnp.where(row_valid, confidence, 0.0),
+                          sub[..., :2], sub[..., 2:], raw)
+
+
 class FineSubMatching(nn.Module):
   """The official `FineSubMatching` (denser=False), with static shapes."""
   dim: int
@@ -36,8 +86,12 @@ class FineSubMatching(nn.Module):
   thr: float
 
   @nn.compact
-  def __call__(self, feat0: jax.Array, feat1: jax.Array, window_valid: jax.Array) -> FineMatches:
+  def __call__(self, feat0: jax.Array, feat1: jax.Array, window_valid: jax.Array,
+               train: bool = False):
     """feat0, feat1: fine-process outputs `[M, WW, C]`; window_valid `[M]` (padding slots False).
+
+    Inference (`train=False`) returns `FineMatches`; `train=True` the official
+    training semantics as `FineTrainMatches` (see `train_matches`).
 
     Selection, as the official code: a window is kept iff its 25x25 maximum
     exceeds `thr`; its match is the maximum (the first one in (i, j) order if
@@ -50,6 +104,10 @@ class FineSubMatching(nn.Module):
     f0, f1 = f0 / f0.shape[-1] ** 0.5, f1 / f1.shape[-1] ** 0.5
     sim = jnp.einsum('mlc,msc->mls', f0, f1) / self.temperature
     conf = jax.nn.softmax(sim, axis=1) * jax.nn.softmax(sim, axis=2)
+    mlp_0, mlp_2 = dense(2 * self.dim, 'subpixel_mlp_0'), dense(4, 'subpixel_mlp_2')
+    subpixel_mlp = lambda pair: mlp_2(nn.relu(mlp_0(pair)))
+    if train:
+      return train_matches(conf, feat0, feat1, window_valid, self.thr, subpixel_mlp)
     m, ww, _ = conf.shape
 
     flat = conf.reshape(m, ww * ww)
@@ -67,7 +125,7 @@ class FineSubMatching(nn.Module):
 
     take = jax.vmap(lambda f, t: f[t])
     pair = jnp.concatenate([take(feat0, token0), take(feat1, token1)], -1)
-    raw = dense(4, 'subpixel_mlp_2')(nn.relu(dense(2 * self.dim, 'subpixel_mlp_0')(pair)))
+    raw = subpixel_mlp(pair)
     sub = jnp.tanh(raw) * 0.5
     grid = lambda t: jnp.stack([t % self.window, t // self.window], -1).astype(jnp.float32)
     return FineMatches(conf, token0, token1, best_conf, keep,
