@@ -20,7 +20,7 @@ from xoftr_jax import coarse_matching as cm
 from xoftr_jax import layers
 from xoftr_jax.backbone import ResNet82, normalize_image
 from xoftr_jax.coarse_transformer import LocalFeatureTransformer
-from xoftr_jax.fine_matching import FineMatches, FineSubMatching
+from xoftr_jax.fine_matching import FineMatches, FineSubMatching, FineTrainMatches
 from xoftr_jax.fine_process import FineProcess
 from xoftr_jax.position_encoding import sine_position_encoding
 
@@ -227,6 +227,101 @@ class XoFTR(nn.Module):
         confidence=jnp.where(valid, fine.confidence, 0.0), valid=valid,
         keypoints0_c=xy0 * scale_c * s0, keypoints1_c=xy1 * scale_c * s1,
         coarse=coarse, fine=fine)
+
+  def train_forward(self, image0: jax.Array, image1: jax.Array, conf_matrix_gt: jax.Array,
+                    spv_num_ids: jax.Array, mask0: Optional[jax.Array] = None,
+                    mask1: Optional[jax.Array] = None, scale0: Optional[jax.Array] = None,
+                    scale1: Optional[jax.Array] = None, rng: Optional[jax.Array] = None,
+                    pred_indices: Optional[jax.Array] = None,
+                    gt_pad_indices: Optional[jax.Array] = None) -> 'XoFTRTrainOutput':
+    """The official training forward (`self.training`, `inference=False`).
+
+    Apply with `method=XoFTR.train_forward, mutable=['batch_stats']`: every
+    BatchNorm uses batch statistics and updates its running statistics (the
+    backbone once, one batch of 2B for same-size images; conv_merge once per
+    image). Inputs as `__call__`, plus the coarse supervision
+    (`conf_matrix_gt [B, L, S]`, `spv_num_ids`) for the GT pads, and `rng` for
+    the two draws of the coarse sampling, or the draws themselves
+    (`pred_indices`, `gt_pad_indices`, see `coarse_matching.sample_training_matches`).
+    """
+    c = self.config
+    mc = c.match_coarse
+    stride_c = c.resolution[0]
+    check_inputs(image0, image1, mask0, mask1, stride_c)
+    with jax.default_matmul_precision(c.matmul_precision):
+      (fc0, fm0, ff0), (fc1, fm1, ff1) = self.extract(image0, image1, train=True)
+      b, h0c, w0c, _ = fc0.shape
+      _, h1c, w1c, _ = fc1.shape
+      has_mask = mask0 is not None
+      if not has_mask:
+        mask0 = jnp.ones((b, h0c, w0c), bool)
+        mask1 = jnp.ones((b, h1c, w1c), bool)
+      mask0, mask1 = mask0.astype(bool), mask1.astype(bool)
+      flat0, flat1 = mask0.reshape(b, -1), mask1.reshape(b, -1)
+      t0, t1 = self.transform(fc0, fc1, flat0, flat1)
+      sim = self.coarse_matching(t0, t1, flat0, flat1)
+      conf01, conf10 = jax.nn.softmax(sim, axis=2), jax.nn.softmax(sim, axis=1)
+
+      selection = cm.training_selection(conf01, conf10, mc.thr, mc.border_rm, w0c, w1c,
+                                        cm.valid_extent(mask0), cm.valid_extent(mask1))
+      num_slots = cm.num_train_slots(b, h0c * w0c, h1c * w1c, mc.train_coarse_percent, has_mask)
+      num_train = (cm.num_train_matches(mask0, mask1, mc.train_coarse_percent) if has_mask
+                   else num_slots)
+      coarse = cm.sample_training_matches(
+          selection, conf01, conf10, conf_matrix_gt, spv_num_ids, num_train, num_slots,
+          mc.train_pad_num_gt_min, rng, pred_indices, gt_pad_indices)
+
+      maps = lambda t, fc: t.reshape(fc.shape)
+      fine_f0, fine_f1 = self.fine_process(
+          (maps(t0, fc0), fc0, fm0, ff0), (maps(t1, fc1), fc1, fm1, ff1),
+          coarse.b_ids, coarse.i_ids, coarse.j_ids, (w0c, w1c), train=True)
+      fine = self.fine_matching(fine_f0, fine_f1, coarse.valid, train=True)
+
+    # Keypoints in the official operation order: integer window position,
+    # + sub-pixel refinement, x (image / fine ratio of image0) x scale[b].
+    ones = jnp.ones((b, 2), jnp.float32)
+    s0 = (ones if scale0 is None else scale0)[coarse.b_ids]
+    s1 = (ones if scale1 is None else scale1)[coarse.b_ids]
+    scale_c = image0.shape[1] / h0c
+    scale_f_c = ff0.shape[1] // h0c
+    scale_i_f = image0.shape[1] / ff0.shape[1]
+    win = c.fine_window_size
+    xy0, xy1 = cm.cell_to_xy(coarse.i_ids, w0c), cm.cell_to_xy(coarse.j_ids, w1c)
+    token_xy = lambda t: jnp.stack([t % win, t // win], -1).astype(jnp.float32)
+    tokens0 = jnp.arange(win * win)[None]
+    kp0_f = ((token_xy(tokens0) + xy0[:, None] * scale_f_c - win // 2) + fine.subpixel0) * (
+        scale_i_f * s0)[:, None]
+    kp1_f = ((token_xy(fine.token1) + xy1[:, None] * scale_f_c - win // 2) + fine.subpixel1) * (
+        scale_i_f * s1)[:, None]
+    return XoFTRTrainOutput(
+        conf_matrix_0_to_1=conf01, conf_matrix_1_to_0=conf10, coarse=coarse,
+        keypoints0_c=xy0 * (scale_c * s0), keypoints1_c=xy1 * (scale_c * s1),
+        fine=fine, keypoints0_f=kp0_f, keypoints1_f=kp1_f,
+        match_valid=fine.valid & coarse.valid[:, None] & (fine.confidence != 0))
+
+
+@flax.struct.dataclass
+class XoFTRTrainOutput:
+  """`XoFTR.train_forward` outputs; M' fine slots (static), WW = window tokens.
+
+  conf_matrix_0_to_1/1_to_0 `[B, L, S]`: the dual-softmax halves (softmax over
+  S / over L); coarse: the M' fine-stage windows (`TrainingMatches`);
+  keypoints0_c/1_c `[M', 2]`: their coarse keypoints in original-resolution
+  pixels (the official `mkpts*_c` where `~coarse.is_gt_pad`); fine:
+  `FineTrainMatches` `[M', WW]`; keypoints0_f/1_f `[M', WW, 2]`: the official
+  differentiable `mkpts*_f_train` (original-resolution pixels) of match slot
+  (window m, image0 token i); match_valid `[M', WW]`: that slot is a fine match
+  (flattened row-major it is the official match order).
+  """
+  conf_matrix_0_to_1: jax.Array
+  conf_matrix_1_to_0: jax.Array
+  coarse: cm.TrainingMatches
+  keypoints0_c: jax.Array
+  keypoints1_c: jax.Array
+  fine: FineTrainMatches
+  keypoints0_f: jax.Array
+  keypoints1_f: jax.Array
+  match_valid: jax.Array
 
 
 def _chunked_windows(mdl: XoFTR, windows, coarse: cm.CoarseMatches, chunk: int, shape):
