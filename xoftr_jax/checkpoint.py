@@ -42,6 +42,10 @@ LEAF_TABLE = {
     ('batch_stats', 'mean'): 'running_mean',
     ('batch_stats', 'var'): 'running_var',
     ('batch_stats', 'num_batches_tracked'): 'num_batches_tracked',
+    # XoFTR_Pretrain's learned mask tokens: top-level `[1, C, 1, 1]` -> `[C]`.
+    ('params', 'mask_token_c'): 'mask_token_c',
+    ('params', 'mask_token_m'): 'mask_token_m',
+    ('params', 'mask_token_f'): 'mask_token_f',
 }
 # PyTorch keys with no Flax counterpart: the never-used `temperature` of
 # CrossBidirectionalAttention.
@@ -178,6 +182,20 @@ def _to_flax_layout(value: np.ndarray, want: tuple[int, ...]) -> np.ndarray:
   elif value.ndim == 4 and len(want) == 2:      # 1x1 Conv used as Dense
     value = value.reshape(value.shape[:2]).T
   elif value.ndim == 2:                         # Linear [O, I] -> [I, O]
+    value = value.T
+  elif value.ndim == 4 and len(want) == 1:      # mask token [1, C, 1, 1] -> [C]
+    value = value.reshape(-1)
+  return value
+
+
+def to_torch_layout(value: np.ndarray, torch_shape: tuple[int, ...]) -> np.ndarray:
+  """The inverse of the Flax layout transform, e.g. for gradients or exports."""
+  value = np.asarray(value)
+  if len(torch_shape) == 4 and value.ndim == 4:   # [kh, kw, I, O] -> [O, I, kh, kw]
+    value = value.transpose(3, 2, 0, 1)
+  elif len(torch_shape) == 4:                     # Dense as 1x1 Conv, mask tokens
+    value = (value.T if value.ndim == 2 else value).reshape(torch_shape)
+  elif value.ndim == 2:                           # [I, O] -> Linear [O, I]
     value = value.T
   return value
 
