@@ -3,9 +3,11 @@
     python tools/check_reference.py ../shared/fixtures/reference
 
 Any directory in the same format works (other seeds, sizes, batch sizes):
-every size, threshold and count is read from its files. Prints one row per
-check (max abs error, max relative error, pass/fail) and exits 1 on any
-failure.
+every size, threshold and count is read from its files. Runs the inference
+checks (`infer_*.npz`) and the training / MIM pretraining step checks
+(`train_step*.npz`, `pretrain_step*.npz`) of the files present; `--suite`
+selects one group. Prints one row per check (max abs error, max relative
+error, pass/fail) and exits 1 on any failure.
 """
 import argparse
 import pathlib
@@ -17,12 +19,18 @@ from xoftr_jax import reference
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument('fixture_dir', type=pathlib.Path)
+  parser.add_argument('--suite', choices=('all', 'inference', 'training'), default='all')
   args = parser.parse_args(argv)
-  if not (args.fixture_dir / 'default_config.json').is_file():
-    print(f'error: {args.fixture_dir} is not a fixture directory (no default_config.json)',
-          file=sys.stderr)
+  if not any((args.fixture_dir / name).is_file()
+             for name in ('default_config.json', 'small_config.json')):
+    print(f'error: {args.fixture_dir} is not a fixture directory (no default_config.json '
+          'or small_config.json)', file=sys.stderr)
     return 1
-  checks = reference.inference_checks(args.fixture_dir)
+  checks = []
+  if args.suite in ('all', 'inference'):
+    checks += reference.inference_checks(args.fixture_dir)
+  if args.suite in ('all', 'training'):
+    checks += reference.training_checks(args.fixture_dir)
   if not checks:
     print(f'error: no fixture files found in {args.fixture_dir}', file=sys.stderr)
     return 1

@@ -17,7 +17,7 @@ in [0, 1], coarse masks `[B, H/8, W/8]`, `scale0/1`, and the geometry of
 """
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Optional
 
 import jax
 import jax.numpy as jnp

@@ -6,7 +6,10 @@ format) holds the official config (`default_config.json`), weights
 final output (their README documents each array). `inference_checks(dir)`
 runs this port on the same inputs through the jitted path and returns one
 `Check` per compared quantity; sizes, thresholds and counts are read from the
-files. Used by the test suite and by `tools/check_reference.py`.
+files. `training_checks(dir)` does the same for one training step and one
+MIM pretraining step (losses, gradients, BatchNorm statistics; see the
+training section below). Used by the test suite and by
+`tools/check_reference.py`.
 
 Tolerances (the project's parity contract): features max|d| <= 1e-4 max|ref| +
 1e-5; keypoints 1e-3 px; confidences 1e-4; match sets and ids identical.
@@ -16,12 +19,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import re
+from typing import NamedTuple
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import traverse_util
 
-from xoftr_jax import checkpoint, config_utils, model as model_lib
+from xoftr_jax import checkpoint, config_utils, mim, objectives, model as model_lib
 
 INFERENCE_FILES = ('infer_same_size.npz', 'infer_diff_size.npz', 'infer_batch_mask.npz',
                    'infer_zero_matches.npz')
@@ -249,6 +256,8 @@ _CHECKS = {'infer_same_size.npz': _same_size_checks, 'infer_diff_size.npz': _dif
 def inference_checks(fixture_dir, files=INFERENCE_FILES, runner: InferenceRunner | None = None):
   """All inference parity checks for the fixture files present in `fixture_dir`."""
   fixture_dir = pathlib.Path(fixture_dir)
+  if not any((fixture_dir / name).exists() for name in files):
+    return []
   run = runner or InferenceRunner(fixture_dir)
   checks = []
   for name in files:
@@ -267,3 +276,343 @@ def format_table(checks) -> str:
   n_fail = sum(not c.passed for c in checks)
   rows.append(f'{len(checks) - n_fail} passed, {n_fail} failed')
   return '\n'.join(rows)
+
+
+# --------------------------------------------------------------------- training
+#
+# `training_checks(dir)` replays `train_step.npz` (small config,
+# `xoftr_small_random.ckpt`) and `pretrain_step.npz`
+# (`xoftr_small_pretrain_random.ckpt`) through `objectives.matching_loss` /
+# `objectives.pretrain_loss` (the official draws injected) and compares
+# supervision, sampling, every model output the files hold, the losses, every
+# gradient (PyTorch names and layouts), the global gradient norm and the
+# updated BatchNorm statistics.
+#
+# ReLU kinks. A ReLU whose pre-activation is within float32 rounding of 0
+# passes or blocks its gradient depending on the last bits of the forward
+# pass, which no independent float32 implementation reproduces (measured on
+# train_step: 2 of ~1e6 backbone pre-activations, |x| <= 6.3e-7 on a scale of
+# ~10, fall on the other side of 0 in the official run than in a float64
+# replay; each changes the gradients of every layer below it by up to 2%).
+# `reconcile_relu_kinks` therefore lets the reference decide exactly those
+# ties: going from the deepest backbone ReLU up, a pre-activation with
+# |x| < KINK_RTOL x (its layer's max) has its gradient gate flipped iff that
+# halves the reference mismatch of the preceding BatchNorm's bias gradient in
+# its channel (that gradient is the sum of the gate's outputs, so a flip moves
+# it by exactly the cotangent there). The flipped gradient is then recomputed
+# exactly (the forward pass is unchanged), and every tolerance applies to it.
+
+TRAINING_FILES = ('train_step.npz', 'pretrain_step.npz')
+LOSS_RTOL = 1e-4
+GRAD_RTOL, GRAD_ATOL = 1e-3, 1e-6
+NORM_RTOL = 1e-4
+STATS_TOL = 1e-5
+KINK_RTOL = 1e-6
+KINK_MAX = 16     # more gate flips than this would hide a real difference
+
+
+def rel_check(name, ours, ref, rtol) -> Check:
+  ours, ref = float(np.asarray(ours, np.float64)), float(np.asarray(ref, np.float64))
+  err = abs(ours - ref)
+  rel = err / max(abs(ref), 1e-30)
+  return Check(name, err, rel, rel <= rtol, f'{ours:.7g} vs {ref:.7g}')
+
+
+def grad_check(name, ours, ref) -> Check:
+  ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
+  if ours.shape != ref.shape:
+    return Check(name, np.inf, np.inf, False, f'shape {ours.shape} vs reference {ref.shape}')
+  scale = float(np.abs(ref).max())
+  err = float(np.abs(ours - ref).max())
+  return Check(name, err, err / max(scale, 1e-30), err <= GRAD_RTOL * scale + GRAD_ATOL)
+
+
+class BackboneRelus:
+  """`nn.intercept_methods` interceptor exposing the backbone's ReLUs.
+
+  Works through the modules around each ReLU of `ResNet82` (no change to it):
+  site 'stem' (after the first BatchNorm, consumed by the first block),
+  '<block>/a' (after bn1, consumed by conv2), '<block>/b' (after bn2 +
+  shortcut, the block output). Records each pre-activation in `pre` and adds
+  to each ReLU output `deltas[site]` (zeros: differentiating w.r.t. them gives
+  the output cotangents) and `flips[site] * (x - stop_gradient(x))` (zero in
+  the forward pass; +1 / -1 opens / closes the gradient gate at x).
+  """
+
+  def __init__(self, deltas=None, flips=None):
+    self.deltas, self.flips = deltas or {}, flips or {}
+    self.pre, self.order, self._bn = {}, [], {}
+
+  def _site(self, name, out, pre):
+    self.pre[name] = pre
+    self.order.append(name)
+    if name in self.deltas:
+      out = out + self.deltas[name]
+    if name in self.flips:
+      out = out + self.flips[name] * (pre - jax.lax.stop_gradient(pre))
+    return out
+
+  def __call__(self, next_fun, args, kwargs, context):
+    path = tuple(context.module.path)
+    if context.method_name != '__call__' or len(path) < 2 or path[0] != 'backbone':
+      return next_fun(*args, **kwargs)
+    if len(path) == 2 and re.fullmatch(r'layer\d+_\d+', path[1]):   # a BasicBlock
+      block, x = path[1], args[0]
+      if 'stem' not in self.pre:
+        x = self._site('stem', x, self._bn['stem'])
+      out = next_fun(x, *args[1:], **kwargs)
+      shortcut = self._bn.get(f'{block}/downsample_1', x)
+      return self._site(f'{block}/b', out, self._bn[f'{block}/bn2'] + shortcut)
+    if len(path) == 3 and path[2] == 'conv2':
+      x = self._site(f'{path[1]}/a', args[0], self._bn[f'{path[1]}/bn1'])
+      return next_fun(x, *args[1:], **kwargs)
+    out = next_fun(*args, **kwargs)
+    if path == ('backbone', 'bn1'):
+      self._bn['stem'] = out
+    elif len(path) == 3 and path[2] in ('bn1', 'bn2', 'downsample_1'):
+      self._bn[f'{path[1]}/{path[2]}'] = out
+    return out
+
+  @staticmethod
+  def bias_path(site: str) -> tuple:
+    """Flax path of the bias of the BatchNorm right before a site's ReLU."""
+    if site == 'stem':
+      return ('backbone', 'bn1', 'bias')
+    block, which = site.split('/')
+    return ('backbone', block, 'bn1' if which == 'a' else 'bn2', 'bias')
+
+
+class ProbeResult(NamedTuple):
+  """One step through `make_probe`: the step's outputs, and per ReLU site the
+  pre-activation (`pre`) and the cotangent of its output (`cot`)."""
+  terms: dict
+  grads: dict
+  stats: dict
+  aux: dict
+  pre: dict
+  cot: dict
+
+
+def make_probe(loss_fn):
+  """jit `(params, batch_stats, batch, deltas, flips) -> ProbeResult`, and `site_shapes`.
+
+  `loss_fn(params, batch_stats, batch) -> (loss, (terms, stats, aux))`.
+  """
+  def wrapped(params, deltas, batch_stats, batch, flips):
+    relus = BackboneRelus(deltas, flips)
+    with nn.intercept_methods(relus):
+      loss, (terms, stats, aux) = loss_fn(params, batch_stats, batch)
+    return loss, (terms, stats, aux, relus.pre)
+
+  grad_fn = jax.value_and_grad(wrapped, argnums=(0, 1), has_aux=True)
+
+  @jax.jit
+  def probe(params, batch_stats, batch, deltas, flips):
+    (_, (terms, stats, aux, pre)), (grads, cot) = grad_fn(params, deltas, batch_stats, batch,
+                                                          flips)
+    return ProbeResult(terms, grads, stats, aux, pre, cot)
+
+  def site_shapes(params, batch_stats, batch):
+    """{site: ShapeDtypeStruct} of the pre-activations, and the sites in call order."""
+    relus = BackboneRelus()
+    def forward(params, batch_stats, batch):
+      with nn.intercept_methods(relus):
+        loss_fn(params, batch_stats, batch)
+      return relus.pre
+    return jax.eval_shape(forward, params, batch_stats, batch), list(relus.order)
+
+  return probe, site_shapes
+
+
+def torch_grads(grads) -> dict:
+  """Flax gradient tree -> {PyTorch parameter name: array in the Flax layout}."""
+  return {checkpoint.torch_key('params', path): np.asarray(value)
+          for path, value in traverse_util.flatten_dict(grads).items()}
+
+
+def reconcile_relu_kinks(probe, site_shapes, variables, batch, ref_grads):
+  """Runs `probe` with the reference's decisions at ReLU rounding ties (see above).
+
+  Returns (probe outputs with the final flips, list of (site, index, x, scale),
+  the gradients before any flip).
+  """
+  params, stats = variables['params'], variables['batch_stats']
+  shapes, order = site_shapes(params, stats, batch)
+  zeros = {name: jnp.zeros(s.shape, s.dtype) for name, s in shapes.items()}
+  flips = {name: np.zeros(s.shape, np.float32) for name, s in shapes.items()}
+  result = jax.tree.map(np.asarray, probe(params, stats, batch, zeros, flips))
+  raw_grads = result.grads
+  done = []
+  for site in reversed(order):
+    pre, cot = result.pre[site], result.cot[site]
+    key = checkpoint.torch_key('params', BackboneRelus.bias_path(site))
+    ref = np.asarray(ref_grads[key], np.float64)
+    ours = traverse_util.flatten_dict(result.grads)[BackboneRelus.bias_path(site)]
+    resid = np.asarray(ours, np.float64) - ref
+    tol = GRAD_RTOL * np.abs(ref).max() + GRAD_ATOL
+    scale = float(np.abs(pre).max())
+    candidates = np.argwhere(np.abs(pre) < KINK_RTOL * scale)
+    candidates = sorted(map(tuple, candidates), key=lambda p: -abs(float(cot[p])))
+    changed = False
+    for p in candidates:
+      c = p[-1]
+      is_open = pre[p] > 0
+      move = -float(cot[p]) if is_open else float(cot[p])
+      if abs(resid[c]) > 0.1 * tol and abs(resid[c] + move) < 0.5 * abs(resid[c]):
+        flips[site][p] = -1.0 if is_open else 1.0
+        resid[c] += move
+        done.append((site, p, float(pre[p]), scale))
+        changed = True
+    if changed:
+      result = jax.tree.map(np.asarray, probe(params, stats, batch, zeros, flips))
+  return result, done, raw_grads
+
+
+def _gradient_checks(tag, grads, stats, z, ref_grads, flips, raw_grads):
+  """Per-tensor gradients, the global norm, the updated BatchNorm statistics."""
+  checks = []
+  raw_failures = _raw_failures(raw_grads, ref_grads)
+  ours = torch_grads(grads)
+  none_keys = set(str(k) for k in z['grad_none_keys']) if 'grad_none_keys' in z else set()
+  expected = set(ref_grads) - none_keys
+  checks.append(equal_check(f'{tag}/grad_keys', sorted(ours), sorted(expected)))
+  checks.append(Check(f'{tag}/grad_none_keys_zero', 0.0, 0.0,
+                      all(not np.any(ref_grads[k]) for k in none_keys),
+                      f'{len(none_keys)} parameters without gradient (not created here)'))
+  total = 0.0
+  for key in sorted(ours):
+    if key in ref_grads:
+      value = checkpoint.to_torch_layout(ours[key], ref_grads[key].shape)
+      checks.append(grad_check(f'{tag}/grad/{key}', value, ref_grads[key]))
+    total += float(np.sum(np.square(ours[key], dtype=np.float64)))
+  checks.append(rel_check(f'{tag}/grad_global_norm', np.sqrt(total), z['grad_global_norm'],
+                          NORM_RTOL))
+  worst = max((abs(x) / s for _, _, x, s in flips), default=0.0)
+  checks.append(Check(f'{tag}/relu_kinks', float(len(flips)), worst, len(flips) <= KINK_MAX,
+                      f'{len(flips)} ReLU rounding ties decided as the reference (|x| <= '
+                      f'{worst:.1e} x layer max); without: {raw_failures} tensors off'))
+  for path, value in traverse_util.flatten_dict(stats).items():
+    key = 'bn_after.' + checkpoint.torch_key('batch_stats', path)
+    if key not in z:
+      checks.append(Check(key, np.inf, np.inf, False, 'not in the fixture'))
+    elif path[-1] == 'num_batches_tracked':
+      checks.append(equal_check(f'{tag}/{key}', value, z[key]))
+    else:
+      checks.append(abs_check(f'{tag}/{key}', value, z[key], STATS_TOL))
+  n_ref = sum(k.startswith('bn_after.') for k in z.files)
+  checks.append(equal_check(f'{tag}/num_bn_stats', len(traverse_util.flatten_dict(stats)), n_ref))
+  return checks
+
+
+def _raw_failures(grads, ref_grads) -> int:
+  ours = torch_grads(grads)
+  return sum(not grad_check(k, checkpoint.to_torch_layout(v, ref_grads[k].shape),
+                            ref_grads[k]).passed for k, v in ours.items() if k in ref_grads)
+
+
+def _fixture_config(fixture_dir):
+  return config_utils.from_official(json.loads((fixture_dir / 'small_config.json').read_text()))
+
+
+def _train_step_checks(fixture_dir, z, ref_grads):
+  tag = 'train'
+  config = _fixture_config(fixture_dir)
+  net = model_lib.build(config)
+  variables = checkpoint.read_weights(fixture_dir / 'xoftr_small_random.ckpt',
+                                      model_lib.variable_shapes(net))
+  batch = {k: z[k] for k in objectives.MATCHING_KEYS if k in z}
+  batch.update(image0=z['image0'][:, 0], image1=z['image1'][:, 0])
+  batch = objectives.select_arrays(batch, objectives.MATCHING_KEYS)
+  injected = {k: jnp.asarray(z[k]) for k in objectives.INJECTABLE}
+  loss_fn = lambda p, s, b: objectives.matching_loss(p, s, b, None, net, config, injected)
+  probe, site_shapes = make_probe(loss_fn)
+  (terms, grads, stats, aux, _, _), flips, raw = reconcile_relu_kinks(
+      probe, site_shapes, variables, batch, ref_grads)
+  spv, out = aux['supervision'], aux['output']
+  co, fine = out.coarse, out.fine
+  c = [equal_check(f'{tag}/conf_matrix_gt', spv['conf_matrix_gt'], z['conf_matrix_gt'] > 0),
+       equal_check(f'{tag}/spv_w_pt0_i', spv['spv_w_pt0_i'], z['spv_w_pt0_i']),
+       equal_check(f'{tag}/spv_pt1_i', spv['spv_pt1_i'], z['spv_pt1_i']),
+       equal_check(f'{tag}/spv_num_gt', spv['spv_num_gt'], len(z['spv_b_ids'])),
+       equal_check(f'{tag}/randint_highs', [co.num_pred, spv['spv_num_ids']],
+                   z['randint_calls_high']),
+       equal_check(f'{tag}/num_matches_train', co.num_train, z['num_matches_train']),
+       feature_check(f'{tag}/conf_matrix_0_to_1', out.conf_matrix_0_to_1, z['conf_matrix_0_to_1']),
+       feature_check(f'{tag}/conf_matrix_1_to_0', out.conf_matrix_1_to_0, z['conf_matrix_1_to_0'])]
+  valid = co.valid
+  c.append(equal_check(f'{tag}/num_fine_windows', valid.sum(), len(z['b_ids'])))
+  if not c[-1].passed:
+    return c
+  for key in ('b_ids', 'i_ids', 'j_ids', 'is_gt_pad'):
+    ours = getattr(co, key)[valid]
+    c.append(equal_check(f'{tag}/{key}', ours, z[key]))
+  pred = valid & ~co.is_gt_pad
+  c += [abs_check(f'{tag}/coarse_mkpts0_c', out.keypoints0_c[pred], z['coarse_mkpts0_c'],
+                  KEYPOINT_TOL),
+        abs_check(f'{tag}/coarse_mkpts1_c', out.keypoints1_c[pred], z['coarse_mkpts1_c'],
+                  KEYPOINT_TOL),
+        abs_check(f'{tag}/coarse_mconf', co.confidence[pred], z['coarse_mconf'], CONFIDENCE_TOL),
+        feature_check(f'{tag}/conf_matrix_fine', fine.conf_matrix[valid], z['conf_matrix_fine']),
+        equal_check(f'{tag}/conf_matrix_f_gt', aux['conf_matrix_f_gt'][valid],
+                    z['conf_matrix_f_gt'])]
+  match = out.match_valid.reshape(-1)
+  c.append(equal_check(f'{tag}/n_fine', match.sum(), len(z['m_bids'])))
+  if c[-1].passed:
+    flat = lambda a: a.reshape((-1,) + a.shape[2:])[match]
+    m_bids = np.broadcast_to(co.b_ids[:, None], out.match_valid.shape)
+    c += [equal_check(f'{tag}/m_bids', flat(m_bids), z['m_bids']),
+          abs_check(f'{tag}/mkpts0_f_train', flat(out.keypoints0_f), z['mkpts0_f_train'],
+                    KEYPOINT_TOL),
+          abs_check(f'{tag}/mkpts1_f_train', flat(out.keypoints1_f), z['mkpts1_f_train'],
+                    KEYPOINT_TOL),
+          abs_check(f'{tag}/mconf_f', flat(fine.confidence), z['mconf_f'], CONFIDENCE_TOL),
+          feature_check(f'{tag}/sym_epi_dist', terms['sub_distance'][match], z['sym_epi_dist']),
+          equal_check(f'{tag}/n_sub_loss_terms', terms['num_sub_terms'], z['n_sub_loss_terms'])]
+  c += [rel_check(f'{tag}/{k}', terms[k], z[k], LOSS_RTOL)
+        for k in ('loss_c', 'loss_f', 'loss_sub', 'loss')]
+  return c + _gradient_checks(tag, grads, stats, z, ref_grads, flips, raw)
+
+
+def _pretrain_step_checks(fixture_dir, z, ref_grads):
+  tag = 'pretrain'
+  config = _fixture_config(fixture_dir)
+  net = mim.build(config)
+  variables = mim.read_weights(fixture_dir / 'xoftr_small_pretrain_random.ckpt', net)
+  batch = {'image0_norm': z['image0_norm'][:, 0], 'image1_norm': z['image1_norm'][:, 0],
+           'mae_mask0': z['mae_mask0'], 'mae_mask1': z['mae_mask1'],
+           'mask0': z['mask0'], 'mask1': z['mask1']}
+  batch = objectives.select_arrays(batch, objectives.PRETRAIN_KEYS)
+  loss_fn = lambda p, s, b: objectives.pretrain_loss(p, s, b, net, config)
+  probe, site_shapes = make_probe(loss_fn)
+  (terms, grads, stats, aux, _, _), flips, raw = reconcile_relu_kinks(
+      probe, site_shapes, variables, batch, ref_grads)
+  out = aux['output']
+  c = [equal_check(f'{tag}/masked_image0', out.masked_image0, z['masked_image0'][:, 0]),
+       equal_check(f'{tag}/masked_image1', out.masked_image1, z['masked_image1'][:, 0]),
+       equal_check(f'{tag}/target0', aux['target0'], z['target0']),
+       equal_check(f'{tag}/target1', aux['target1'], z['target1'])]
+  valid = out.valid
+  c.append(equal_check(f'{tag}/num_windows', valid.sum(), len(z['b_ids'])))
+  if c[-1].passed:
+    for key in ('b_ids', 'i_ids', 'j_ids', 'ids_image0', 'ids_image1'):
+      c.append(equal_check(f'{tag}/{key}', getattr(out, key)[valid], z[key]))
+    c += [feature_check(f'{tag}/pred0', out.pred0[valid], z['pred0']),
+          feature_check(f'{tag}/pred1', out.pred1[valid], z['pred1'])]
+  c += [rel_check(f'{tag}/{k}', terms[k], z[k], LOSS_RTOL) for k in ('loss0', 'loss1', 'loss')]
+  return c + _gradient_checks(tag, grads, stats, z, ref_grads, flips, raw)
+
+
+_TRAINING_CHECKS = {'train_step.npz': (_train_step_checks, 'train_step_grads.npz'),
+                    'pretrain_step.npz': (_pretrain_step_checks, 'pretrain_step_grads.npz')}
+
+
+def training_checks(fixture_dir, files=TRAINING_FILES):
+  """The training and MIM step parity checks for the fixture files present."""
+  fixture_dir = pathlib.Path(fixture_dir)
+  checks = []
+  for name in files:
+    fn, grads_name = _TRAINING_CHECKS[name]
+    if (fixture_dir / name).exists():
+      with np.load(fixture_dir / name) as z, np.load(fixture_dir / grads_name) as g:
+        checks += fn(fixture_dir, z, dict(g))
+  return checks

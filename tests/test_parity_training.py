@@ -1,0 +1,105 @@
+"""Parity of one training step and one MIM pretraining step with the official ones.
+
+All checks are computed once (module scope: one compile per objective) by
+`xoftr_jax.reference.training_checks`, the code `tools/check_reference.py`
+runs; each test asserts one group. Tolerances: losses 1e-4 relative, every
+gradient max|d| <= 1e-3 max|ref| + 1e-6, global gradient norm 1e-4 relative,
+running statistics 1e-5, discrete outputs identical (see `reference`).
+"""
+import numpy as np
+import pytest
+
+from xoftr_jax import reference
+
+
+@pytest.fixture(scope='module')
+def checks(fixtures_dir):
+  return {c.name: c for c in reference.training_checks(fixtures_dir)}
+
+
+def _assert_group(checks, prefix, names=None, min_count=1):
+  group = [c for n, c in checks.items() if n.startswith(prefix) and
+           (names is None or n[len(prefix):] in names)]
+  assert len(group) >= max(min_count, len(names or ())), (
+      f'{len(group)} checks named {prefix}{sorted(names or [])}: the fixture lacks arrays?')
+  failed = [c for c in group if not c.passed]
+  assert not failed, '\n' + reference.format_table(failed)
+  return group
+
+
+def test_supervision_is_identical(checks):
+  _assert_group(checks, 'train/', {'conf_matrix_gt', 'spv_w_pt0_i', 'spv_pt1_i', 'spv_num_gt',
+                                   'conf_matrix_f_gt'})
+
+
+def test_coarse_sampling_replays_the_official_draws(checks):
+  _assert_group(checks, 'train/', {'randint_highs', 'num_matches_train', 'num_fine_windows',
+                                   'b_ids', 'i_ids', 'j_ids', 'is_gt_pad'})
+
+
+def test_coarse_and_fine_outputs(checks):
+  _assert_group(checks, 'train/', {'conf_matrix_0_to_1', 'conf_matrix_1_to_0', 'coarse_mkpts0_c',
+                                   'coarse_mkpts1_c', 'coarse_mconf', 'conf_matrix_fine'})
+  # Ties in a window give one match per tied row (the fixture has such a window).
+  _assert_group(checks, 'train/', {'n_fine', 'm_bids', 'mkpts0_f_train', 'mkpts1_f_train',
+                                   'mconf_f', 'sym_epi_dist', 'n_sub_loss_terms'})
+
+
+def test_training_loss_terms(checks):
+  group = _assert_group(checks, 'train/', {'loss_c', 'loss_f', 'loss_sub', 'loss'})
+  assert all(c.max_rel <= 1e-4 for c in group)
+
+
+@pytest.mark.parametrize('tag', ['train', 'pretrain'])
+def test_every_gradient_and_the_global_norm(checks, tag, fixtures_dir):
+  grads = _assert_group(checks, f'{tag}/grad/', min_count=150)
+  with np.load(fixtures_dir / f'{tag}_step_grads.npz') as g, \
+       np.load(fixtures_dir / f'{tag}_step.npz') as z:
+    assert len(grads) == len(g.files) - len(z['grad_none_keys'])
+  _assert_group(checks, f'{tag}/', {'grad_keys', 'grad_none_keys_zero', 'grad_global_norm'})
+  # ReLU gates at float32 rounding ties of 0 are decided as the reference did:
+  # few, and each pre-activation is a rounding-level value.
+  kinks = checks[f'{tag}/relu_kinks']
+  assert kinks.passed and kinks.max_rel <= reference.KINK_RTOL
+
+
+@pytest.mark.parametrize('tag', ['train', 'pretrain'])
+def test_running_statistics(checks, tag, fixtures_dir):
+  stats = _assert_group(checks, f'{tag}/bn_after.', min_count=48)
+  counts = [c for c in stats if c.name.endswith('num_batches_tracked')]
+  assert len(counts) == len(stats) // 3
+  _assert_group(checks, f'{tag}/', {'num_bn_stats'})
+
+
+def test_pretraining_step(checks):
+  _assert_group(checks, 'pretrain/', {'masked_image0', 'masked_image1', 'target0', 'target1',
+                                      'num_windows', 'b_ids', 'i_ids', 'j_ids', 'ids_image0',
+                                      'ids_image1', 'pred0', 'pred1'})
+  group = _assert_group(checks, 'pretrain/', {'loss0', 'loss1', 'loss'})
+  assert all(c.max_rel <= 1e-4 for c in group)
+
+
+def test_check_reference_tool_runs_the_training_suite(tmp_path, monkeypatch, capsys):
+  import importlib.util
+  import pathlib
+  tool = pathlib.Path(__file__).resolve().parents[1] / 'tools' / 'check_reference.py'
+  spec = importlib.util.spec_from_file_location('check_reference', tool)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  assert mod.main([str(tmp_path)]) == 1                      # not a fixture directory
+  (tmp_path / 'small_config.json').write_text('{}')
+  assert mod.main([str(tmp_path)]) == 1                      # no fixture files
+  calls = []
+
+  def fake(name, passed):
+    def checks(fixture_dir):
+      calls.append(name)
+      return [reference.Check(f'{name}/x', 0.5, 0.5, passed)]
+    return checks
+
+  monkeypatch.setattr(reference, 'inference_checks', fake('inference', True))
+  monkeypatch.setattr(reference, 'training_checks', fake('training', False))
+  assert mod.main([str(tmp_path)]) == 1
+  assert 'training/x' in capsys.readouterr().out and calls == ['inference', 'training']
+  assert mod.main([str(tmp_path), '--suite', 'inference']) == 0
+  assert calls[-1] == 'inference'
