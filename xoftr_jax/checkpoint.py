@@ -176,7 +176,7 @@ def torch_key(collection: str, path: tuple[str, ...]) -> str:
   return '.'.join(modules + [leaf])
 
 
-def _to_flax_layout(value: np.ndarray, want: tuple[int, ...]) -> np.ndarray:
+def to_flax_layout(value: np.ndarray, want: tuple[int, ...]) -> np.ndarray:
   if value.ndim == 4 and len(want) == 4:        # Conv [O, I, kh, kw] -> [kh, kw, I, O]
     value = value.transpose(2, 3, 1, 0)
   elif value.ndim == 4 and len(want) == 2:      # 1x1 Conv used as Dense
@@ -218,7 +218,7 @@ def from_torch_state_dict(state: Mapping[str, np.ndarray], template: Mapping[str
       missing.append(key)
       continue
     used.add(key)
-    value = _to_flax_layout(np.asarray(state[key]), tuple(spec.shape))
+    value = to_flax_layout(np.asarray(state[key]), tuple(spec.shape))
     if tuple(value.shape) != tuple(spec.shape):
       mismatched.append(f'{key}: checkpoint {tuple(state[key].shape)} vs model '
                         f'{tuple(spec.shape)} (Flax layout)')
