@@ -44,6 +44,24 @@ def test_streaming_stats_equal_dense(chunk):
   np.testing.assert_allclose(cols.norm[1, -70:], f0.shape[1], rtol=1e-6)
 
 
+def test_block_diagonal_linear_attention_equals_per_head():
+  from xoftr_jax.coarse_transformer import linear_attention
+  rng = np.random.default_rng(2)
+  q, k, v = (jnp.asarray(rng.normal(size=(2, n, 8, 16)), jnp.float32) for n in (120, 90, 90))
+  q_mask = jnp.ones((2, 120)).at[1, -30:].set(0)
+  kv_mask = jnp.ones((2, 90)).at[1, -20:].set(0)
+  q1 = (jax.nn.elu(q) + 1) * q_mask[:, :, None, None]
+  k1 = (jax.nn.elu(k) + 1) * kv_mask[:, :, None, None]
+  v1 = v * kv_mask[:, :, None, None]
+  kv = jnp.einsum('nshd,nshv->nhdv', k1, v1)
+  ref = jnp.einsum('nlhd,nhdv->nlhv', q1, kv) / (
+      jnp.einsum('nlhd,nhd->nlh', q1, k1.sum(axis=1)) + 1e-6)[..., None]
+  with jax.default_matmul_precision('highest'):
+    out = linear_attention(q, k, v, q_mask, kv_mask)
+  np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)
+  np.testing.assert_array_equal(out[1, -30:], 0.0)   # masked queries
+
+
 def test_streaming_never_holds_the_similarity_matrix():
   l = s = 4096
   args = (jax.ShapeDtypeStruct((1, l, 256), jnp.float32), jax.ShapeDtypeStruct((1, s, 256), jnp.float32),

@@ -119,11 +119,24 @@ class Matcher:
       raise ValueError(f'preprocess.bucket={bucket} must be a multiple of preprocess.df='
                        f'{config.preprocess.df} (or 0: no bucketing)')
     self.bucket = bucket
-    self.compiled_shapes = set()
     self._forward = jax.jit(
         lambda v, a, b, s0, s1, n0, n1: self.net.apply(v, a, b, scale0=s0, scale1=s1, size0=n0,
                                                          size1=n1),
         compiler_options=model_lib.compiler_options())
+    self._compiled = {}
+
+  @property
+  def compiled_shapes(self) -> list:
+    """The (image0, image1) input shapes compiled so far (one executable each)."""
+    return list(self._compiled)
+
+  def _call(self, *args):
+    """The forward on (image0, image1, scale0, scale1, size0, size1); compiles once per shape."""
+    key = (args[0].shape, args[1].shape)
+    if key not in self._compiled:
+      self._compiled[key] = self._forward.lower(self.variables, *args).compile()
+      model_lib.release_compile_memory()
+    return self._compiled[key](self.variables, *args)
 
   @classmethod
   def from_checkpoint(cls, path, config: ml_collections.ConfigDict | str | None = None) -> 'Matcher':
@@ -162,8 +175,7 @@ class Matcher:
       h, w = bucket_shape(x0.shape[1:3], x1.shape[1:3], self.bucket)
       sizes = tuple(np.array([x.shape[1:3]], np.int32) for x in (x0, x1))
       x0, x1 = (np.pad(x, ((0, 0), (0, h - x.shape[1]), (0, w - x.shape[2]), (0, 0))) for x in (x0, x1))
-    self.compiled_shapes.add((x0.shape, x1.shape))
-    out = self._forward(self.variables, jnp.asarray(x0), jnp.asarray(x1), s0, s1, *sizes)
+    out = self._call(jnp.asarray(x0), jnp.asarray(x1), s0, s1, *sizes)
     valid = np.asarray(out.valid[0])
     overflow = int(out.coarse.num_overflow[0])
     if overflow:

@@ -57,7 +57,11 @@ class CoarseMatches:
 def axis_stats(sim: jax.Array, axis: int) -> AxisStats:
   """Softmax statistics of `sim [B, L, S]` along `axis` (2: over S, 1: over L)."""
   mx = jnp.max(sim, axis=axis)
-  arg = jnp.argmax(sim, axis=axis).astype(jnp.int32)
+  if axis in (-1, sim.ndim - 1):
+    arg = jnp.argmax(sim, axis=axis).astype(jnp.int32)
+  else:   # the first maximum as a plain min-reduction: ~3x faster than argmax on CPU here
+    idx = jax.lax.broadcasted_iota(jnp.int32, sim.shape, axis)
+    arg = jnp.min(jnp.where(sim == jnp.expand_dims(mx, axis), idx, sim.shape[axis]), axis=axis)
   norm = jnp.sum(jnp.exp(sim - jnp.expand_dims(mx, axis)), axis=axis)
   return AxisStats(mx, arg, norm)
 

@@ -35,13 +35,16 @@ def crop_windows(feat: jax.Array, b_ids, cell_ids, coarse_width: int, size: int,
   of `size` x `size` pixels with stride `stride` around (stride*x, stride*y),
   zero padded by size//2, token index `ky * size + kx`.
   """
-  pad = size // 2
-  feat = jnp.pad(feat, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+  h, w = feat.shape[1:3]
   x, y = cell_ids % coarse_width, cell_ids // coarse_width
-  k = jnp.arange(size)
-  rows = (y * stride)[:, None] + k          # [M, size]
+  k = jnp.arange(size) - size // 2
+  rows = (y * stride)[:, None] + k          # [M, size], may fall outside the map
   cols = (x * stride)[:, None] + k
-  win = feat[b_ids[:, None, None], rows[:, :, None], cols[:, None, :]]
+  # Clipped gather + zeroing instead of a zero-padded copy of the whole map.
+  inside = (((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < w))[:, None, :])
+  win = feat[b_ids[:, None, None], jnp.clip(rows, 0, h - 1)[:, :, None],
+             jnp.clip(cols, 0, w - 1)[:, None, :]]
+  win = jnp.where(inside[..., None], win, 0.0)
   return win.reshape(win.shape[0], size * size, feat.shape[-1])
 
 

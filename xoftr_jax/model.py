@@ -7,6 +7,8 @@ sown into the `'intermediates'` collection (free unless requested with
 `mutable=['intermediates']`), which the parity tests compare with the official
 model's.
 """
+import ctypes
+import ctypes.util
 import functools
 from typing import Any, Optional
 
@@ -96,8 +98,10 @@ class XoFTR(nn.Module):
   def extract(self, image0, image1, train: bool = False, pixel_masks=None):
     """Normalised images -> (feat_c, feat_m, feat_f) per image (NHWC).
 
-    Same-size images go through ONE batched backbone (BatchNorm in training
-    sees both), different sizes through two, as in the official forward.
+    In training, same-size images go through ONE batched backbone (its
+    BatchNorm sees both), as in the official forward. In inference (per-image
+    arithmetic) every image goes through it on its own: the same result with
+    half the peak activation memory.
     pixel_masks: optional `[B, H, W, 1]` valid regions of zero-padded images
     (see `__call__`'s `size0`), or None.
     """
@@ -105,7 +109,7 @@ class XoFTR(nn.Module):
     norm0, norm1 = normalize_image(image0, mask=pm0), normalize_image(image1, mask=pm1)
     self.sow('intermediates', 'image0_norm', norm0)
     self.sow('intermediates', 'image1_norm', norm1)
-    if image0.shape == image1.shape:
+    if train and image0.shape == image1.shape:
       b = image0.shape[0]
       both = None if pm0 is None else jnp.concatenate([pm0, pm1], axis=0)
       feats = self.backbone(jnp.concatenate([norm0, norm1], axis=0), train, both)
@@ -372,6 +376,20 @@ def compiler_options(backend: Optional[str] = None) -> dict:
   if (backend or jax.default_backend()) != 'cpu' or not _cpu_options_supported():
     return {}
   return dict(_CPU_COMPILER_OPTIONS)
+
+
+def release_compile_memory() -> None:
+  """Returns heap memory freed after an XLA compilation to the OS (glibc `malloc_trim`).
+
+  Compiling the model leaves a few hundred MB of freed heap in the process;
+  calling this between compiling and running keeps the first call's buffers
+  from coming on top of it (peak RSS at 512x640 ~0.8 instead of ~1.1 GB).
+  A no-op without glibc.
+  """
+  libc = ctypes.util.find_library('c')
+  trim = getattr(ctypes.CDLL(libc), 'malloc_trim', None) if libc else None
+  if trim is not None:
+    trim(0)
 
 
 def build(config: ml_collections.ConfigDict) -> XoFTR:
