@@ -129,7 +129,8 @@ def jax_worker(job: dict) -> dict:
   net = model_lib.build(config)
   variables = checkpoint.read_weights(job['weights'], model_lib.variable_shapes(net))
   rss_loaded = _rss_mib()
-  fwd = jax.jit(lambda v, a, b, m0, m1: net.apply(v, a, b, m0, m1))
+  fwd = jax.jit(lambda v, a, b, m0, m1: net.apply(v, a, b, m0, m1),
+                compiler_options={} if job['plain_xla'] else model_lib.compiler_options())
   compiled = {}
 
   def run(pair):
@@ -140,6 +141,7 @@ def jax_worker(job: dict) -> dict:
     if key not in compiled:
       t0 = time.perf_counter()
       compiled[key] = (fwd.lower(variables, *args).compile(), time.perf_counter() - t0)
+      model_lib.release_compile_memory()   # as the API does
     fn = compiled[key][0]
     return (lambda: jax.block_until_ready(fn(variables, *args))), compiled[key][1]
 
@@ -292,6 +294,8 @@ def main(argv=None) -> int:
   parser.add_argument('--warmup', type=int, default=2)
   parser.add_argument('--rounds', type=int, default=2)
   parser.add_argument('--threads', type=int, default=2, help='torch threads')
+  parser.add_argument('--plain-xla', action='store_true',
+                      help="JAX without the model's XLA compiler options (model.compiler_options)")
   parser.add_argument('--torch-python', default=sys.executable,
                       help='Python with torch for the official worker (default: this one)')
   parser.add_argument('--json', help='write all results here')
@@ -317,7 +321,7 @@ def main(argv=None) -> int:
       job = {'pairs_npz': str(tmp / 'pairs.npz'), 'pair_names': [p['name'] for p in pairs],
              'weights': args.weights, 'config': args.config, 'overrides': overrides,
              'official': args.official, 'threads': args.threads, 'runs': args.runs,
-             'warmup': args.warmup}
+             'warmup': args.warmup, 'plain_xla': args.plain_xla}
       (tmp / 'job.json').write_text(json.dumps(job))
       python = args.torch_python if kind == 'torch' else sys.executable
       print(f'round {rnd + 1}/{args.rounds}: {name} ...', file=sys.stderr, flush=True)
