@@ -83,6 +83,19 @@ def test_pretraining_end_to_end(pairs, tmp_path):
   assert result['step'] == 2 and np.isfinite(result['loss']) and result['loss0'] > 0
   assert (tmp_path / 'mim' / 'checkpoints' / '2').is_dir()
   assert list((tmp_path / 'mim' / 'tensorboard').glob('events.out.tfevents.*'))
+  # Fine-tuning starts from the MIM run: the shared parameters come over, the
+  # matching heads (absent from the MIM model) keep their initialisation.
+  from xoftr_jax import model as model_lib
+  matcher = model_lib.build(smoke_config(pairs))
+  template = model_lib.variable_shapes(matcher)
+  loaded = training.load_initial_variables(tmp_path / 'mim', template)
+  mim_params = jax.device_get(result['state'].params)
+  np.testing.assert_array_equal(loaded['params']['backbone']['conv1']['kernel'],
+                                mim_params['backbone']['conv1']['kernel'])
+  np.testing.assert_array_equal(loaded['params']['fine_process']['self_attn_f']['gamma'],
+                                mim_params['fine_process']['self_attn_f']['gamma'])
+  assert isinstance(loaded['params']['coarse_matching']['final_proj']['kernel'],
+                    jax.ShapeDtypeStruct)   # not in the MIM model: left to the initialiser
 
 
 def one_pair_config(root, **overrides):
