@@ -2,29 +2,33 @@
 
     python tools/compare_torch.py --official /tmp/xoftr_official \\
         --weights ../shared/fixtures/reference/xoftr_random.ckpt \\
-        [--variant float32] [--variant bfloat16:model.compute_dtype=bfloat16] \\
-        [--size 512x640] [--pairs 6] [--runs 10] [--warmup 2] [--rounds 2] [--threads 2]
+        [--variant float32] [--variant bf16:model.matmul_dtype=bfloat16] \\
+        [--size 512x640] [--pairs 6] [--runs 10] [--warmup 2] [--threads 2]
 
 `--official` is a checkout of github.com/OnderT/XoFTR (e.g. `git archive` of the
 mirror into /tmp); torch and that code are imported only by this tool's torch
-worker (run this script with a Python that has torch; the JAX workers need
-only the project). Without `--official` only the JAX variants are compared
-(the first one is the reference of the others).
+worker (`--torch-python`: a Python with torch; the JAX workers need only the
+project). Without `--official` only the JAX variants are compared (the first
+one is the reference of the others). A variant is `name[:key=value,...]`,
+config overrides.
 
-Pairs: the fixture inputs (`infer_*.npz`: small, some of different sizes) and
-METU-VisTIR thermal/visible pairs from `../shared/data` resized to `--size`
-(H x W). Every implementation/variant runs in its own subprocess so that its
-peak RSS is its own; `--rounds` alternates the subprocesses (A B A B ...) so
-that load changes on a shared machine hit all of them alike. Latency is the
-median over all rounds of `--runs` calls after `--warmup` calls on the first
-METU pair; the official model runs in eval mode under `torch.no_grad()` with
-`torch.set_num_threads(--threads)`.
+Pairs: METU-VisTIR thermal/visible pairs from `../shared/data` resized to
+`--size` (H x W; the first is the timing pair) and the fixture inputs
+(`infer_*.npz`: small, some of different sizes, one batch of two padded pairs).
+Every implementation/variant is a persistent subprocess (its peak RSS is its
+own, compilation included): each loads, matches every pair, warms up, then
+the timed calls on the timing pair are INTERLEAVED, one call per worker in
+rotating order, so that load changes on a shared machine hit all of them
+alike. Reported: median, min, max; ratios of medians, of minima (the least
+disturbed runs) and the median of per-round ratios. The official model runs
+in eval mode under `torch.no_grad()` with `torch.set_num_threads(--threads)`.
 
 Agreement with the reference (official model, else the first variant):
 coarse and final match sets are compared by identity (b, i, j) and
 (b, i, j, fine token0, token1); `jaccard` = |A n B| / |A u B|; keypoint
 differences (px, Euclidean, max over both images) and confidence
-differences over the common final matches.
+differences over the common final matches; pairs whose coarse candidates
+overflowed `max_matches` are listed.
 """
 from __future__ import annotations
 
@@ -40,6 +44,7 @@ import tempfile
 import time
 
 import numpy as np
+import tqdm
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / 'shared'
@@ -93,17 +98,6 @@ def parse_overrides(spec: str) -> tuple[str, dict]:
 
 # ----------------------------------------------------------------------------- workers
 
-def _time_calls(fn, warmup: int, runs: int) -> list[float]:
-  for _ in range(warmup):
-    fn()
-  times = []
-  for _ in range(runs):
-    t0 = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - t0)
-  return times
-
-
 def _rss_mib() -> float:
   with open('/proc/self/status') as f:
     for line in f:
@@ -145,8 +139,8 @@ def jax_worker(job: dict) -> dict:
     fn = compiled[key][0]
     return (lambda: jax.block_until_ready(fn(variables, *args))), compiled[key][1]
 
-  results = []
-  for n, pair in enumerate(job['pairs']):
+  results, timed = [], None
+  for pair in job['pairs']:
     call, compile_s = run(pair)
     out = jax.tree.map(np.asarray, call())
     b, k = out.valid.shape
@@ -159,11 +153,10 @@ def jax_worker(job: dict) -> dict:
                              -1).tolist(),
            'kpts0': out.keypoints0[fv].tolist(), 'kpts1': out.keypoints1[fv].tolist(),
            'conf': out.confidence[fv].tolist(), 'num_overflow': out.coarse.num_overflow.tolist()}
-    if n == 0:
-      res['times'] = _time_calls(call, job['warmup'], job['runs'])
     results.append(res)
+    timed = timed or call
   return {'impl': 'jax', 'device': str(jax.devices()[0]), 'pairs': results,
-          'rss_loaded_mib': rss_loaded}
+          'rss_loaded_mib': rss_loaded}, timed
 
 
 def torch_worker(job: dict) -> dict:
@@ -183,12 +176,12 @@ def torch_worker(job: dict) -> dict:
   rss_loaded = _rss_mib()
   thr = config['fine']['thr']
 
-  results = []
-  for n, pair in enumerate(job['pairs']):
+  results, timed = [], None
+  for pair in job['pairs']:
     data = {k: torch.from_numpy(np.asarray(pair[k])) for k in ('image0', 'image1', 'mask0', 'mask1')
             if k in pair}
 
-    def call():
+    def call(data=data):   # bound now: the timed call is the first pair's
       d = dict(data)
       with torch.no_grad():
         model(d)
@@ -214,11 +207,10 @@ def torch_worker(job: dict) -> dict:
     res = {'name': pair['name'], 'coarse': coarse.tolist(), 'final': final.tolist(),
            'kpts0': d['mkpts0_f'].numpy().tolist(), 'kpts1': d['mkpts1_f'].numpy().tolist(),
            'conf': d['mconf_f'].numpy().tolist()}
-    if n == 0:
-      res['times'] = _time_calls(call, job['warmup'], job['runs'])
     results.append(res)
+    timed = timed or call
   return {'impl': 'torch', 'device': f'cpu, torch {torch.__version__}, {job["threads"]} threads',
-          'pairs': results, 'rss_loaded_mib': rss_loaded}
+          'pairs': results, 'rss_loaded_mib': rss_loaded}, timed
 
 
 def worker_main(kind: str, job_path: str, out_path: str) -> int:
@@ -231,7 +223,17 @@ def worker_main(kind: str, job_path: str, out_path: str) -> int:
                    if f'{n}/{k}' in z})
       pairs.append(pair)
   job['pairs'] = pairs
-  result = (torch_worker if kind == 'torch' else jax_worker)(job)
+  result, timed = (torch_worker if kind == 'torch' else jax_worker)(job)
+  for _ in range(job['warmup']):
+    timed()
+  print('ready', flush=True)
+  # Serve timed calls of the first pair, one per 'run' line, until 'quit'.
+  for line in sys.stdin:
+    if line.strip() != 'run':
+      break
+    t0 = time.perf_counter()
+    timed()
+    print(time.perf_counter() - t0, flush=True)
   result['peak_rss_mib'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
   pathlib.Path(out_path).write_text(json.dumps(result))
   return 0
@@ -285,14 +287,13 @@ def main(argv=None) -> int:
   parser.add_argument('--config', default='xoftr_default')
   parser.add_argument('--variant', action='append',
                       help="JAX variant 'name[:key=value,...]' (config overrides); repeatable; "
-                      "default: float32 and bfloat16")
+                      "default: float32 and bf16 (model.matmul_dtype=bfloat16)")
   parser.add_argument('--size', default='512x640', help='HxW of the METU pairs')
   parser.add_argument('--pairs', type=int, default=6, help='number of METU pairs')
   parser.add_argument('--fixtures', default=str(SHARED / 'fixtures/reference'))
   parser.add_argument('--data', default=str(SHARED / 'data'))
   parser.add_argument('--runs', type=int, default=10)
   parser.add_argument('--warmup', type=int, default=2)
-  parser.add_argument('--rounds', type=int, default=2)
   parser.add_argument('--threads', type=int, default=2, help='torch threads')
   parser.add_argument('--plain-xla', action='store_true',
                       help="JAX without the model's XLA compiler options (model.compiler_options)")
@@ -309,59 +310,82 @@ def main(argv=None) -> int:
   if not pairs:
     raise SystemExit('no image pairs found (give --fixtures / --data)')
   variants = [parse_overrides(v) for v in (args.variant or
-                                           ['float32', 'bfloat16:model.compute_dtype=bfloat16'])]
+                                           ['float32', 'bf16:model.matmul_dtype=bfloat16'])]
   impls = ([('official', 'torch', {})] if args.official else []) + [
       (name, 'jax', ov) for name, ov in variants]
   tmp = pathlib.Path(tempfile.mkdtemp(prefix='compare_torch_'))
   arrays = {f'{n}/{k}': v for n, p in enumerate(pairs) for k, v in p.items() if k != 'name'}
   np.savez(tmp / 'pairs.npz', **arrays)
-  results = {name: [] for name, _, _ in impls}
-  for rnd in range(args.rounds):
-    for name, kind, overrides in impls:
-      job = {'pairs_npz': str(tmp / 'pairs.npz'), 'pair_names': [p['name'] for p in pairs],
-             'weights': args.weights, 'config': args.config, 'overrides': overrides,
-             'official': args.official, 'threads': args.threads, 'runs': args.runs,
-             'warmup': args.warmup, 'plain_xla': args.plain_xla}
-      (tmp / 'job.json').write_text(json.dumps(job))
-      python = args.torch_python if kind == 'torch' else sys.executable
-      print(f'round {rnd + 1}/{args.rounds}: {name} ...', file=sys.stderr, flush=True)
-      subprocess.run([python, __file__, '--worker', kind, str(tmp / 'job.json'), str(tmp / 'out.json')],
-                     check=True)
-      results[name].append(json.loads((tmp / 'out.json').read_text()))
+  workers = {}
+  for name, kind, overrides in impls:   # started one after the other: no overlapping compiles
+    job = {'pairs_npz': str(tmp / 'pairs.npz'), 'pair_names': [p['name'] for p in pairs],
+           'weights': args.weights, 'config': args.config, 'overrides': overrides,
+           'official': args.official, 'threads': args.threads, 'warmup': args.warmup,
+           'plain_xla': args.plain_xla}
+    (tmp / f'{name}.job.json').write_text(json.dumps(job))
+    python = args.torch_python if kind == 'torch' else sys.executable
+    print(f'{name}: loading, matching {len(pairs)} pairs, warming up ...', file=sys.stderr, flush=True)
+    proc = subprocess.Popen([python, __file__, '--worker', kind, str(tmp / f'{name}.job.json'),
+                             str(tmp / f'{name}.out.json')], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+    if proc.stdout.readline().strip() != 'ready':
+      raise SystemExit(f'the {name} worker failed (see its messages above)')
+    workers[name] = proc
+  times = {name: [] for name in workers}
+  names = list(workers)
+  for n in tqdm.trange(args.runs, desc='interleaved timed runs', file=sys.stderr):
+    for name in names[n % len(names):] + names[:n % len(names)]:   # rotating order
+      time.sleep(0.3)   # let the previous worker's spinning threads settle
+      workers[name].stdin.write('run\n')
+      workers[name].stdin.flush()
+      times[name].append(float(workers[name].stdout.readline()))
+  results = {}
+  for name, proc in workers.items():
+    proc.stdin.write('quit\n')
+    proc.stdin.close()
+    if proc.wait():
+      raise SystemExit(f'the {name} worker exited with status {proc.returncode}')
+    results[name] = json.loads((tmp / f'{name}.out.json').read_text())
 
   ref_name = impls[0][0]
   timing_pair = pairs[0]
   h, w = timing_pair['image0'].shape[2:]
   print(f'\n{len(pairs)} pairs; timing pair {timing_pair["name"]} ({h}x{w} HxW, batch 1), '
-        f'{args.runs} runs after {args.warmup} warm-ups x {args.rounds} rounds')
-  print(f"{'impl':>10s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'round medians':>20s} "
-        f"{'ratio':>6s} {'compile s':>9s} {'peak RSS MiB':>12s} {'RSS loaded':>10s}  device")
+        f'{args.runs} interleaved runs each after {args.warmup} warm-ups')
+  print(f"{'impl':>10s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'ratio':>6s} "
+        f"{'ratio of min':>12s} {'paired ratio':>12s} {'compile s':>9s} {'peak RSS MiB':>12s} "
+        f"{'RSS loaded':>10s}  device")
   summary = {'pairs': [p['name'] for p in pairs], 'impls': {}}
-  ref_median = None
-  for name, kind, _ in impls:
-    rounds = results[name]
-    times = [t for r in rounds for t in r['pairs'][0]['times']]
-    med = statistics.median(times)
-    ref_median = ref_median or med
-    round_meds = ' '.join(f"{statistics.median(r['pairs'][0]['times']):.2f}" for r in rounds)
-    compile_s = rounds[-1]['pairs'][0].get('compile_s', float('nan'))
-    peak = max(r['peak_rss_mib'] for r in rounds)
-    print(f"{name:>10s} {med:9.3f} {min(times):7.3f} {max(times):7.3f} {round_meds:>20s} "
-          f"{med / ref_median:6.2f} {compile_s:9.2f} {peak:12.0f} "
-          f"{rounds[-1]['rss_loaded_mib']:10.0f}  {rounds[-1]['device']}")
-    summary['impls'][name] = {'median_s': med, 'times': times, 'ratio': med / ref_median,
-                              'compile_s': compile_s, 'peak_rss_mib': peak,
-                              'device': rounds[-1]['device']}
+  ref = times[ref_name]
+  for name, _, _ in impls:
+    t = times[name]
+    med = statistics.median(t)
+    paired = statistics.median(a / b for a, b in zip(t, ref))   # same round, same load
+    r = results[name]
+    compile_s = r['pairs'][0].get('compile_s', float('nan'))
+    print(f"{name:>10s} {med:9.3f} {min(t):7.3f} {max(t):7.3f} {med / statistics.median(ref):6.2f} "
+          f"{min(t) / min(ref):12.2f} {paired:12.2f} {compile_s:9.2f} {r['peak_rss_mib']:12.0f} "
+          f"{r['rss_loaded_mib']:10.0f}  {r['device']}")
+    summary['impls'][name] = {'median_s': med, 'min_s': min(t), 'times': t,
+                              'ratio': med / statistics.median(ref), 'paired_ratio': paired,
+                              'min_ratio': min(t) / min(ref), 'compile_s': compile_s,
+                              'peak_rss_mib': r['peak_rss_mib'], 'device': r['device']}
+    if 'num_overflow' in r['pairs'][0]:
+      summary['impls'][name]['num_overflow'] = [sum(p['num_overflow']) for p in r['pairs']]
   print(f'\nagreement with {ref_name} (all {len(pairs)} pairs):')
   print(f"{'impl':>10s} {'coarse ours/ref/common':>24s} {'jaccard':>7s} {'final ours/ref/common':>23s} "
         f"{'jaccard':>7s} {'same sets':>9s} {'kpt max px':>10s} {'kpt med':>8s} {'conf max':>8s}")
   for name, _, _ in impls[1:]:
-    s = summarize(results[name][-1]['pairs'], results[ref_name][-1]['pairs'])
+    s = summarize(results[name]['pairs'], results[ref_name]['pairs'])
     c, f = s['coarse'], s['final']
     print(f"{name:>10s} {c['ours']:>8d}/{c['ref']}/{c['common']:<8d} {c['jaccard']:7.4f} "
           f"{f['ours']:>7d}/{f['ref']}/{f['common']:<8d} {f['jaccard']:7.4f} "
           f"{f['identical_pairs']:>4d}/{len(pairs):<4d} {s['kpt_max']:10.2e} {s['kpt_median']:8.1e} "
           f"{s['conf_max']:8.1e}")
+    overflow = summary['impls'][name].get('num_overflow', [])
+    if any(overflow):
+      print(f"{'':>10s} coarse candidates beyond max_matches (dropped): " + ', '.join(
+          f'{p}: {o}' for p, o in zip(summary['pairs'], overflow) if o))
     summary['impls'][name]['agreement'] = s
   if args.json:
     pathlib.Path(args.json).write_text(json.dumps(summary, indent=1))

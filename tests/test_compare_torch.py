@@ -1,0 +1,43 @@
+"""tools/compare_torch.py without torch: its match-agreement metrics and variant parsing."""
+import importlib.util
+import pathlib
+
+import numpy as np
+import pytest
+
+TOOL = pathlib.Path(__file__).resolve().parents[1] / 'tools' / 'compare_torch.py'
+
+
+@pytest.fixture(scope='module')
+def tool():
+  spec = importlib.util.spec_from_file_location('compare_torch', TOOL)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module
+
+
+def _result(final, shift=0.0):
+  final = np.asarray(final)
+  kpts = final[:, 1:3].astype(float)
+  return {'coarse': [f[:3] for f in final.tolist()], 'final': final.tolist(),
+          'kpts0': (kpts + shift).tolist(), 'kpts1': kpts.tolist(), 'conf': [0.5] * len(final)}
+
+
+def test_agreement_counts_identical_matches_and_keypoint_differences(tool):
+  ref = _result([[0, 1, 2, 3, 4], [0, 5, 6, 7, 8], [0, 9, 9, 0, 0]])
+  ours = _result([[0, 1, 2, 3, 4], [0, 5, 6, 7, 8], [0, 10, 11, 0, 0]], shift=0.3)
+  a = tool.agreement(ours, ref)
+  assert a['final'] == (3, 3, 2, 0.5)          # ours, ref, common, jaccard 2/4
+  assert a['kpt_max'] == pytest.approx(0.3 * np.sqrt(2))
+  assert a['conf_max'] == 0.0
+  s = tool.summarize([ours, ref], [ref, ref])
+  assert s['final']['common'] == 5 and s['final']['identical_pairs'] == 1
+  assert s['final']['jaccard'] == pytest.approx(5 / 7)
+
+
+def test_variant_specs(tool):
+  assert tool.parse_overrides('bf16:model.matmul_dtype=bfloat16,model.fine_chunk=64') == (
+      'bf16', {'model.matmul_dtype': 'bfloat16', 'model.fine_chunk': 64})
+  assert tool.parse_overrides('float32') == ('float32', {})
+  with pytest.raises(ValueError, match='key=value'):
+    tool.parse_overrides('x:model.fine_chunk')
