@@ -53,8 +53,11 @@ def get_config():
   model.match_coarse.train_pad_num_gt_min = 200
   # Static-shape output: coarse match slots per pair (padded, with a validity
   # mask). Candidates beyond it are dropped lowest-confidence first and counted
-  # in the `num_overflow` output.
-  model.match_coarse.max_matches = 1024
+  # in the `num_overflow` output. With `fine_chunk` the fine stage only runs on
+  # the used slots, so a larger K costs little time (512x640: 2048 vs 1024
+  # +2% latency, within noise, +60 MB peak RSS); 1024 overflowed on one of six
+  # METU-VisTIR pairs at 512x640 (1797 official matches), 2048 on none.
+  model.match_coarse.max_matches = 2048
   # Inference: the row / column statistics of the L x S similarity are
   # computed in blocks of this many rows (a streaming pass, memory B x
   # row_chunk x S instead of B x L x S; same matches). 0: the dense matrix.

@@ -103,12 +103,16 @@ def stage_profile(net, variables, img0, img1, slots, runs, options) -> list:
     with policy():
       return m.transform(fc0, fc1, flat, flat)
 
-  def coarse(m, t0, t1, hw):
+  def coarse(m, t0, t1, hw, row_chunk):
     b = t0.shape[0]
     flat = jnp.ones(t0.shape[:2], bool)
     mask = flat.reshape(b, *hw)
     with policy():
-      rows, cols = m.coarse_matching(t0, t1, flat, flat, row_chunk=mc.row_chunk or 128)
+      if row_chunk:
+        rows, cols = m.coarse_matching(t0, t1, flat, flat, row_chunk=row_chunk)
+      else:
+        sim = m.coarse_matching(t0, t1, flat, flat)
+        rows, cols = cm.axis_stats(sim, 2), cm.axis_stats(sim, 1)
     cand = cm.select_candidates(rows, cols, mc.thr, mc.border_rm, hw[1], hw[1],
                                 cm.valid_extent(mask), cm.valid_extent(mask))
     return cm.keep_top_k(*cand, slots)
@@ -123,13 +127,14 @@ def stage_profile(net, variables, img0, img1, slots, runs, options) -> list:
 
   rows = []
 
-  def run(name, fn, *args):
+  def run(name, fn, *args, flop_fn=None):
+    """Times `fn`; FLOPs of `flop_fn` (same work without loops) if given."""
     jitted = jax.jit(nn.apply(fn, net), compiler_options=options)
     lowered = jitted.lower(variables, *args)
     compiled = lowered.compile()
     out = jax.block_until_ready(compiled(variables, *args))
     walls, cpus = _timed(lambda: jax.block_until_ready(compiled(variables, *args)), 1, runs)
-    gflop = _gflop(lowered)
+    gflop = _gflop(jax.jit(nn.apply(flop_fn, net)).lower(variables, *args) if flop_fn else lowered)
     rows.append({'stage': name, 'wall_s': statistics.median(walls), 'cpu_s': statistics.median(cpus),
                  'gflop': gflop, 'gflop_per_cpu_s': gflop / statistics.median(cpus)})
     return out
@@ -137,7 +142,8 @@ def stage_profile(net, variables, img0, img1, slots, runs, options) -> list:
   (fc0, fm0, ff0), (fc1, fm1, ff1) = run('backbone', backbone, img0, img1)
   t0, t1 = run('transformer', transformer, fc0, fc1)
   hw = fc0.shape[1:3]
-  matches = run('coarse matching', lambda m, t0, t1: coarse(m, t0, t1, hw), t0, t1)
+  matches = run('coarse matching', lambda m, t0, t1: coarse(m, t0, t1, hw, mc.row_chunk), t0, t1,
+                flop_fn=lambda m, t0, t1: coarse(m, t0, t1, hw, 0))
   maps = lambda t, fc: t.reshape(fc.shape)
   run(f'fine ({slots} slots)', fine, (maps(t0, fc0), fc0, fm0, ff0), (maps(t1, fc1), fc1, fm1, ff1),
       matches.i_ids, matches.j_ids, matches.valid)
@@ -150,7 +156,7 @@ def measure(args, h, w) -> dict:
   from xoftr_jax import checkpoint, config_utils, model as model_lib
 
   config = apply_overrides(config_utils.load_config(args.config), args.set)
-  config.model.match_coarse.max_matches = args.max_matches
+  config.model.match_coarse.max_matches = args.max_matches or config.model.match_coarse.max_matches
   net = model_lib.build(config)
   variables = (checkpoint.read_weights(args.weights, model_lib.variable_shapes(net)) if args.weights
                else model_lib.init_variables(net, jax.random.PRNGKey(0)))
@@ -167,7 +173,7 @@ def measure(args, h, w) -> dict:
   peak_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
   # Work done: the plain graph with the slots the fine loop processed.
-  k = args.max_matches
+  k = config.model.match_coarse.max_matches
   chunk = config.model.fine_chunk
   used = int(out.coarse.valid.sum(axis=1).max())
   slots = k if not chunk or chunk >= k else min(k, -(-used // chunk) * chunk)
@@ -198,7 +204,7 @@ def main(argv=None) -> int:
   parser.add_argument('--runs', type=int, default=10)
   parser.add_argument('--warmup', type=int, default=2)
   parser.add_argument('--batch', type=int, default=1)
-  parser.add_argument('--max-matches', type=int, default=1024)
+  parser.add_argument('--max-matches', type=int, help='coarse match slots (default: the config value)')
   parser.add_argument('--set', nargs='*', default=[], help='config overrides key=value')
   parser.add_argument('--stages', action='store_true', help='also time the stages separately')
   parser.add_argument('--random', action='store_true', help='random images instead of a METU pair')
@@ -214,8 +220,9 @@ def main(argv=None) -> int:
   rows = []
   for size in args.sizes:
     cmd = [sys.executable, __file__, '--one', size, '--config', args.config, '--runs', str(args.runs),
-           '--warmup', str(args.warmup), '--batch', str(args.batch), '--max-matches',
-           str(args.max_matches), '--peak-gflops', str(args.peak_gflops), '--set', *args.set]
+           '--warmup', str(args.warmup), '--batch', str(args.batch), '--peak-gflops',
+           str(args.peak_gflops), '--set', *args.set]
+    cmd += ['--max-matches', str(args.max_matches)] if args.max_matches else []
     cmd += (['--weights', args.weights] if args.weights else []) + (['--stages'] if args.stages else [])
     cmd += ['--random'] if args.random else []
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
@@ -223,8 +230,8 @@ def main(argv=None) -> int:
     if args.json:
       with open(args.json, 'a') as f:
         f.write(json.dumps(rows[-1]) + '\n')
-  print(f"config {args.config} {' '.join(args.set)}, max_matches {args.max_matches}, "
-        f"batch {args.batch}, device {rows[0]['device']}")
+  print(f"config {args.config} {' '.join(args.set)}, max_matches "
+        f"{args.max_matches or 'default'}, batch {args.batch}, device {rows[0]['device']}")
   print(f"{'HxW':>9s} {'compile s':>9s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'cpu s':>6s} "
         f"{'GFLOP':>7s} {'GFLOP/s':>8s} {'% peak':>6s} {'peak RSS MiB':>12s} {'matches c/f':>11s} "
         f"{'fine slots':>10s}")
