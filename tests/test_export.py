@@ -30,17 +30,18 @@ def setup(fixtures_dir, tmp_path_factory):
 
 
 def _assert_same(out, ref):
+  """Same matches; values to the parity tolerances (the XLA options may pick other kernels)."""
   assert int(ref.valid.sum()) > 0
   np.testing.assert_array_equal(out['valid'], ref.valid)
   np.testing.assert_array_equal(out['num_overflow'], ref.coarse.num_overflow)
-  np.testing.assert_allclose(out['keypoints0'], ref.keypoints0, atol=1e-4)
-  np.testing.assert_allclose(out['keypoints1'], ref.keypoints1, atol=1e-4)
-  np.testing.assert_allclose(out['confidence'], ref.confidence, atol=1e-5)
+  np.testing.assert_allclose(out['keypoints0'], ref.keypoints0, atol=1e-3)
+  np.testing.assert_allclose(out['keypoints1'], ref.keypoints1, atol=1e-3)
+  np.testing.assert_allclose(out['confidence'], ref.confidence, atol=1e-4)
 
 
 def test_round_trip(setup):
   path, image0, image1, ref = setup
-  match = export.load(path)
+  match = export.load(path, compiler_options=model_lib.compiler_options())
   assert match.meta['shape0'] == list(SHAPE) and match.meta['max_matches'] == 256
   _assert_same(jax.tree.map(np.asarray, match(image0, image1)), ref)
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
-from typing import Callable, Sequence
+from typing import Callable, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -77,8 +77,12 @@ def save(path, artifact: Artifact) -> pathlib.Path:
   return path if path.suffix == '.npz' else path.with_name(path.name + '.npz')
 
 
-def load(path) -> Callable[[jax.Array, jax.Array], dict]:
-  """The saved matcher as a jitted function `(image0, image1) -> dict of arrays`."""
+def load(path, compiler_options: Optional[dict] = None) -> Callable[[jax.Array, jax.Array], dict]:
+  """The saved matcher as a jitted function `(image0, image1) -> dict of arrays`.
+
+  compiler_options: XLA options for compiling it here, e.g. on CPU those of
+  `xoftr_jax.model.compiler_options()` (Eigen convolutions: faster).
+  """
   path = pathlib.Path(path)
   if not path.is_file():
     raise FileNotFoundError(f'exported matcher {path} does not exist')
@@ -92,7 +96,7 @@ def load(path) -> Callable[[jax.Array, jax.Array], dict]:
     weights = [jnp.asarray(z[f'weight_{n:04d}']) for n in range(meta['num_weights'])]
   want0 = (meta['batch'], *meta['shape0'], 1)
   want1 = (meta['batch'], *meta['shape1'], 1)
-  call = jax.jit(exported.call)
+  call = jax.jit(exported.call, compiler_options=compiler_options)
 
   def match(image0, image1) -> dict:
     for name, img, want in (('image0', image0, want0), ('image1', image1, want1)):
