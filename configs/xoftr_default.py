@@ -86,10 +86,11 @@ def get_config():
   pre = config.preprocess = ml_collections.ConfigDict()
   pre.resize = 640
   pre.df = 8
-  # Size bucketing in the API: both images of a pair are zero-padded to a common
-  # size rounded up to a multiple of this (the padding takes no part in the
-  # matching), so a stream of sizes compiles once per bucket. 0: no padding,
-  # one compilation per distinct pair of sizes.
-  pre.bucket = 128
+  # Size bucketing in the API: each image is zero-padded to its size rounded up
+  # to a multiple of this (the padding takes no part in the matching), so a
+  # stream of sizes compiles once per pair of buckets. RoadScene at resize 640:
+  # 40 distinct pairs of sizes -> 8 buckets, +7.6% pixels (128: 4, +17%).
+  # 0: no padding, one compilation per distinct pair of sizes.
+  pre.bucket = 64
 
   return config

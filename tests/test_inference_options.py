@@ -223,7 +223,8 @@ def test_matcher_buckets_a_stream_of_sizes(fixtures_dir):
   bucketed = api.Matcher(variables, config)
   crops = [(256, 320), (248, 312), (240, 320), (256, 296)]
   results = [bucketed.match(gray0[:h, :w], gray1[:h, :w]) for h, w in crops]
-  assert len(bucketed.compiled_shapes) == 1 and bucketed.bucket == 128
+  assert bucketed.bucket == config.preprocess.bucket > 0
+  assert len(bucketed.compiled_shapes) == 1, bucketed.compiled_shapes
   config.preprocess.bucket = 0
   plain = api.Matcher(variables, config).match(gray0[:248, :312], gray1[:248, :312])
   assert len(plain['confidence']) > 10

@@ -5,12 +5,12 @@ Pre-processing follows the official test code: gray, longer side resized to
 floored to a multiple of `config.preprocess.df` (8), `/ 255`. Keypoints come
 back in the ORIGINAL image's pixels, (x, y).
 
-Size bucketing (`config.preprocess.bucket`): both images of a pair are
-zero-padded at the bottom/right to a common size rounded up to a multiple of
-`bucket` and matched with their valid sizes (`XoFTR.__call__(size0=, size1=)`,
-which makes the padding take no part), so a stream of differently sized images
-compiles once per bucket instead of once per size; the matches equal those of
-the un-padded images up to float rounding.
+Size bucketing (`config.preprocess.bucket`): each image is zero-padded at the
+bottom/right to its size rounded up to a multiple of `bucket` and matched with
+its valid size (`XoFTR.__call__(size0=, size1=)`, which makes the padding take
+no part), so a stream of differently sized images compiles once per pair of
+buckets instead of once per pair of sizes; the matches equal those of the
+un-padded images up to float rounding.
 """
 from __future__ import annotations
 
@@ -91,10 +91,9 @@ def resize_for_model(image: np.ndarray, resize: int | None, df: int):
   return out, np.array([w / w_new, h / h_new], np.float32)
 
 
-def bucket_shape(shape0, shape1, multiple: int) -> tuple[int, int]:
-  """The common padded (H, W) of two `(h, w)` images: the larger sides rounded up to `multiple`."""
-  up = lambda n: -(-n // multiple) * multiple
-  return up(max(shape0[0], shape1[0])), up(max(shape0[1], shape1[1]))
+def bucket_shape(shape, multiple: int) -> tuple[int, int]:
+  """The padded (H, W) of an `(h, w)` image: both sides rounded up to `multiple`."""
+  return tuple(-(-n // multiple) * multiple for n in shape[:2])
 
 
 def config_for_weights(path) -> ml_collections.ConfigDict:
@@ -172,9 +171,9 @@ class Matcher:
     x1, s1, _ = self.prepare(image1)
     sizes = None, None
     if self.bucket:
-      h, w = bucket_shape(x0.shape[1:3], x1.shape[1:3], self.bucket)
       sizes = tuple(np.array([x.shape[1:3]], np.int32) for x in (x0, x1))
-      x0, x1 = (np.pad(x, ((0, 0), (0, h - x.shape[1]), (0, w - x.shape[2]), (0, 0))) for x in (x0, x1))
+      pad = lambda x, hw: np.pad(x, ((0, 0), (0, hw[0] - x.shape[1]), (0, hw[1] - x.shape[2]), (0, 0)))
+      x0, x1 = (pad(x, bucket_shape(x.shape[1:3], self.bucket)) for x in (x0, x1))
     out = self._call(jnp.asarray(x0), jnp.asarray(x1), s0, s1, *sizes)
     valid = np.asarray(out.valid[0])
     overflow = int(out.coarse.num_overflow[0])
