@@ -6,27 +6,15 @@
 Data: the RoadScene pairs beside the repository (../shared/data/roadscene) at
 128 x 128; point `config.data.train.sources.<name>.root` elsewhere for your own.
 """
-from xoftr_jax.configs import data_presets, training_common, xoftr_default
+from xoftr_jax.configs import data_presets, training_common, xoftr_tiny
 
 ROADSCENE = '../shared/data/roadscene'
 
 
-def tiny_model(config):
-  m = config.model
-  m.resnet.initial_dim = 16
-  m.resnet.block_dims = (16, 28, 32)      # medium width divisible by its 7 heads
-  m.coarse.d_model = m.coarse.d_ffn = m.match_coarse.d_model = 32
-  m.coarse.nhead = 4
-  m.coarse.layer_names = ('self', 'cross') * 2
-  m.fine.nhead_fine_level = 4
-  m.match_coarse.train_coarse_percent = 0.3
-  m.match_coarse.train_pad_num_gt_min = 16  # below int(0.3 * 256 cells * batch 2)
-  m.match_coarse.max_matches = 128
-
-
 def get_config(objective: str = 'matching'):
-  config = xoftr_default.get_config()
-  tiny_model(config)
+  config = xoftr_tiny.get_config()
+  config.model.match_coarse.train_pad_num_gt_min = 16  # below int(0.3 * 256 cells * batch 2)
+  config.model.match_coarse.max_matches = 128
   training_common.add_training_fields(config, objective=objective)
   config.batch_size = 2
   config.total_steps = 8

@@ -60,12 +60,13 @@ def aligned_pairs_source(split: str, root: str, homographies_per_pair: int, rand
       split_file=None, num_test=50, homographies_per_pair=homographies_per_pair,
       random_swap=random_swap, resize=640, df=8, pad=True,
       scale_range=(0.8, 1.2), perspective_range=(-0.15, 0.15),
-      rotation_range_deg=(-15.0, 15.0)))
+      rotation_range_deg=(-15.0, 15.0), pseudo_thermal=False))
 
 
-def image_folder_source(root: str):
+def image_folder_source(root: str, include=None):
   return ml_collections.ConfigDict(dict(
-      kind='image_folder', root=root, augment='pseudo_thermal', resize=640, df=8, pad=True,
+      kind='image_folder', root=root, include=include, augment='pseudo_thermal', resize=640,
+      df=8, pad=True,
       scale_range=(0.8, 1.2), perspective_range=(-0.15, 0.15),
       rotation_range_deg=(-15.0, 15.0)))
 

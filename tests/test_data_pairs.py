@@ -151,3 +151,35 @@ def test_image_folder_pseudo_thermal_side(visible_folder):
     # image0 is never warped: it is the plain visible image unless it got the augmentation.
     assert np.array_equal(example['image0'], plain['image']) == (sides[-1] == 1)
   assert 0 < sum(sides) < len(sides)
+
+
+def test_pseudo_thermal_pairs_read_only_the_visible_side(tiny_pairs):
+  # RGB visible images; the infrared folder holds black images that must not be read.
+  rng = np.random.default_rng(1)
+  for i in range(4):
+    cv2.imwrite(str(tiny_pairs / 'vis' / f'p{i}.png'), rng.integers(0, 255, (40, 48, 3), np.uint8))
+    cv2.imwrite(str(tiny_pairs / 'ir' / f'p{i}.png'), np.zeros((40, 48), np.uint8))
+  kwargs = dict(folders=('vis', 'ir'), num_test=1, resize=48, scale_range=(1.0, 1.0),
+                perspective_range=(0.0, 0.0), rotation_range_deg=(0.0, 0.0))
+  train = pairs.AlignedPairs(str(tiny_pairs), pseudo_thermal=True, **kwargs)
+  assert [s for s, *_ in train.pairs] == ['p0', 'p1', 'p2']      # the split still holds
+  example = train.load(0, np.random.default_rng(0))
+  batch.check_example(example)
+  visible = io.rgb_to_gray(io.read_image(str(tiny_pairs / 'vis' / 'p0.png'), color=True))
+  np.testing.assert_allclose(example['image0'][:40, :48], visible / 255.0, atol=1e-6)
+  thermal = example['image1'][:40, :48]
+  assert thermal.std() > 0.05 and np.abs(thermal - visible / 255.0).mean() > 0.05
+  assert example['pair_id'].endswith('#pseudo_thermal')
+  with pytest.raises(ValueError, match='not MIM'):
+    pairs.AlignedPairs(str(tiny_pairs), pseudo_thermal=True, mim_patch_size=16, **kwargs)
+
+
+def test_image_folder_include_pattern(tmp_path):
+  for rel in ('a/s1/visible/x.jpg', 'a/s1/thermal/x.jpg', 'b/s2/visible/y.png', 'top.png'):
+    (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(tmp_path / rel), np.zeros((8, 8, 3), np.uint8))
+  found = image_folder.find_images(str(tmp_path), include='*/*/visible/*')
+  assert [os.path.relpath(p, tmp_path) for p in found] == ['a/s1/visible/x.jpg', 'b/s2/visible/y.png']
+  assert len(image_folder.find_images(str(tmp_path))) == 4
+  with pytest.raises(ValueError, match="matching '\\*/ir/\\*'"):
+    image_folder.find_images(str(tmp_path), include='*/ir/*')

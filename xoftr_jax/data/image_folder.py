@@ -1,6 +1,7 @@
 """Any folder of visible images: homography pairs with one pseudo-thermal view.
 
-Every image under `root` (recursively, sorted) gives one pair: the visible
+Every image under `root` (recursively, sorted; `include` filters the relative
+paths with an fnmatch pattern) gives one pair: the visible
 image and its copy, one of them (chosen at random, as the official
 `random_switch`) passed through the pseudo-thermal augmentation, and the copy
 (image1) warped by a random homography returned as `H_0to1`. The augmentation
@@ -9,6 +10,7 @@ depth or poses.
 """
 from __future__ import annotations
 
+import fnmatch
 import os
 
 import numpy as np
@@ -19,12 +21,20 @@ from xoftr_jax.data import pairs
 from xoftr_jax.data import sources
 
 
-def find_images(root: str) -> list[str]:
-  """Sorted paths of all images under `root` (recursive)."""
+def find_images(root: str, include: str | None = None) -> list[str]:
+  """Sorted paths of all images under `root` (recursive).
+
+  `include`: an fnmatch pattern on the path relative to `root` (`/`-separated),
+  e.g. `'*/*/visible/*'` keeps only the visible images of METU-VisTIR.
+  """
   found = sorted(os.path.join(folder, f) for folder, _, files in os.walk(root) for f in files
                  if f.lower().endswith(pairs.IMAGE_EXTENSIONS))
+  if include is not None:
+    found = [p for p in found
+             if fnmatch.fnmatchcase(os.path.relpath(p, root).replace(os.sep, '/'), include)]
   if not found:
-    raise ValueError(f'no images ({", ".join(pairs.IMAGE_EXTENSIONS)}) under {root!r}')
+    what = f'matching {include!r} ' if include is not None else ''
+    raise ValueError(f'no images ({", ".join(pairs.IMAGE_EXTENSIONS)}) {what}under {root!r}')
   return found
 
 
@@ -36,7 +46,8 @@ class ImageFolder(sources.Source):
   def __init__(self, root: str, augment: str | None = 'pseudo_thermal',
                resize: int | None = 640, df: int | None = 8, pad: bool = True,
                scale_range=(0.8, 1.2), perspective_range=(-0.15, 0.15),
-               rotation_range_deg=(-15.0, 15.0), coarse_stride: int = 8, name: str | None = None):
+               rotation_range_deg=(-15.0, 15.0), coarse_stride: int = 8, name: str | None = None,
+               include: str | None = None):
     if augment not in (None, 'pseudo_thermal'):
       raise ValueError(f"ImageFolder augment must be None or 'pseudo_thermal', got {augment!r}")
     self.root = root
@@ -44,7 +55,7 @@ class ImageFolder(sources.Source):
     self.augment = augment
     self.options = sources.ImageOptions(resize, df, pad, coarse_stride)
     self.ranges = sources.homography_ranges(scale_range, perspective_range, rotation_range_deg)
-    self.paths = find_images(root)
+    self.paths = find_images(root, include)
 
   def __len__(self) -> int:
     return len(self.paths)

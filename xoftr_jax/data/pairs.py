@@ -18,6 +18,12 @@ With `mim_patch_size > 0` the source serves MIM pretraining instead (like the
 KAIST source, but respecting this split): the pair stays aligned (`H_0to1` is
 the identity), images are square padded and normalised as `read_pretrain_gray`,
 and each image gets a random MAE patch mask (`kaist.mim_mask`).
+
+With `pseudo_thermal=True` the second modality is not read: the pair is the
+`folders[0]` image (RGB) in gray and its pseudo-thermal rendering
+(`augment.pseudo_thermal`), rendered before the warp like `ImageFolder`. This
+turns the visible side of a split into extra cross-modal training pairs while
+respecting the split (e.g. the visible side of RoadScene train, never test).
 """
 from __future__ import annotations
 
@@ -25,6 +31,7 @@ import os
 
 import numpy as np
 
+from xoftr_jax.data import augment as augment_lib
 from xoftr_jax.data import io
 from xoftr_jax.data import kaist
 from xoftr_jax.data import sources
@@ -66,7 +73,8 @@ class AlignedPairs(sources.Source):
                scale_range=(0.8, 1.2), perspective_range=(-0.15, 0.15),
                rotation_range_deg=(-15.0, 15.0), coarse_stride: int = 8, name: str | None = None,
                mim_patch_size: int = 0, mim_mask_ratio: float = 0.5,
-               mim_margins: tuple[float, ...] = (0.0, 0.4, 0.0, 0.0)):
+               mim_margins: tuple[float, ...] = (0.0, 0.4, 0.0, 0.0),
+               pseudo_thermal: bool = False):
     if len(folders) != 2:
       raise ValueError(f'folders must name two modalities, got {folders}')
     if homographies_per_pair < 1:
@@ -79,6 +87,9 @@ class AlignedPairs(sources.Source):
     self.mim = (mim_patch_size, mim_mask_ratio, tuple(mim_margins)) if mim_patch_size else None
     if self.mim and not pad:
       raise ValueError('MIM masks need square padded images: set pad=True')
+    if self.mim and pseudo_thermal:
+      raise ValueError('pseudo_thermal pairs are for matching, not MIM: set one of them')
+    self.pseudo_thermal = pseudo_thermal
     images = [list_images(os.path.join(root, folder)) for folder in folders]
     unpaired = sorted(set(images[0]) ^ set(images[1]))
     if unpaired:
@@ -113,9 +124,14 @@ class AlignedPairs(sources.Source):
   def load(self, index: int, rng: np.random.Generator) -> dict:
     pair, repeat = divmod(self._check_index(index), self.homographies_per_pair)
     stem, *paths = self.pairs[pair]
+    if self.pseudo_thermal:
+      rgb = io.read_image(paths[0], color=True)
+      paths = [paths[0], paths[0] + '#pseudo_thermal']
+      grays = [io.rgb_to_gray(rgb), augment_lib.pseudo_thermal(rgb, rng)]
+    else:
+      grays = [io.read_image(p) for p in paths]
     if self.random_swap and rng.random() < 0.5:
-      paths = paths[::-1]
-    grays = [io.read_image(p) for p in paths]
+      paths, grays = paths[::-1], grays[::-1]
     if grays[0].shape != grays[1].shape:
       raise ValueError(f'aligned pair {stem} differs in size: {paths[0]} {grays[0].shape} vs '
                        f'{paths[1]} {grays[1].shape}')
