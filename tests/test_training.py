@@ -238,3 +238,23 @@ def test_train_py_end_to_end_and_bit_identical_resume_after_sigkill(pairs, tmp_p
   a, b = _final_params(full), _final_params(killed)
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
     np.testing.assert_array_equal(x, y)
+  _check_run_export(full, a, tmp_path)
+
+
+def _check_run_export(workdir, params, tmp_path):
+  """tools/convert_weights.py turns the run into a .npz with its model config, which the API loads."""
+  import importlib.util
+  from xoftr_jax import api, checkpoint
+  spec = importlib.util.spec_from_file_location('convert_weights', REPO / 'tools' / 'convert_weights.py')
+  tool = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(tool)
+  out = tmp_path / 'run.npz'
+  assert tool.main([str(workdir), str(out), '--step', '3']) == 0
+  assert tool.main([str(workdir), str(out)]) == 0
+  assert tool.main([str(workdir), str(tmp_path / 'x.npz'), '--step', '4']) == 1  # no such step
+  variables, stored = checkpoint.load(out)
+  assert sorted(stored) == ['loss', 'model', 'preprocess']
+  for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(variables['params'])):
+    np.testing.assert_array_equal(x, y)
+  matcher = api.Matcher.from_checkpoint(out)
+  assert tuple(matcher.config.model.resnet.block_dims) == (16, 28, 32)

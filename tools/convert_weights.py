@@ -1,35 +1,67 @@
-"""Converts an official XoFTR checkpoint to the project's own weights file (no pickle, no torch).
+"""Writes the project's own weights file (.npz: no pickle, no torch) from an official
+checkpoint or from a train.py run.
 
     python tools/convert_weights.py weights_xoftr_640.ckpt xoftr_640.npz [--config xoftr_default]
+    python tools/convert_weights.py runs/tiny tiny.npz [--step 2400]
 
-The output `.npz` stores the Flax variables and the model config; load it with
-`Matcher.from_checkpoint('xoftr_640.npz')` or `--weights xoftr_640.npz`.
+A run directory gives its latest (or `--step`) orbax checkpoint and the model
+config it was trained with (its config.json: model, loss, preprocess). The
+output `.npz` stores the Flax variables and that config; load it with
+`Matcher.from_checkpoint('xoftr_640.npz')` or `--weights xoftr_640.npz`. The
+SHA-256 of the output is printed (the shipped weights' checksum,
+xoftr_jax/pretrained.py).
 """
 import argparse
+import json
+import pathlib
 import sys
 
 import jax
+import ml_collections
 
-from xoftr_jax import checkpoint, config_utils, model as model_lib
+from xoftr_jax import checkpoint, config_utils, model as model_lib, pretrained, training
+
+# The parts of a run's config that describe the model for inference.
+MODEL_KEYS = ('model', 'loss', 'preprocess')
+
+
+def run_config(workdir: pathlib.Path) -> ml_collections.ConfigDict:
+  path = workdir / 'config.json'
+  if not path.is_file():
+    raise FileNotFoundError(f'{workdir} has no config.json: not a train.py run directory')
+  config = json.loads(path.read_text())
+  return ml_collections.ConfigDict({k: config[k] for k in MODEL_KEYS if k in config})
 
 
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument('input', help='official .ckpt (torch zip format)')
+  parser.add_argument('input', help='official .ckpt (torch zip format) or a train.py run directory')
   parser.add_argument('output', help='output .npz')
-  parser.add_argument('--config', default='xoftr_default', help='config name in configs/ or path')
+  parser.add_argument('--config', help='official .ckpt: config name in configs/ or path '
+                      '(default xoftr_default); a run brings its own')
+  parser.add_argument('--step', type=int, help='run directory: this checkpoint step (default: latest)')
   args = parser.parse_args(argv)
   if not args.output.endswith('.npz'):
     parser.error('the output file must end in .npz')
-  config = config_utils.load_config(args.config)
+  source = pathlib.Path(args.input)
   try:
-    variables = checkpoint.read_weights(args.input, model_lib.variable_shapes(model_lib.build(config)))
-  except checkpoint.CheckpointError as e:
+    if source.is_dir():
+      if args.config:
+        parser.error('a run directory brings its own config; drop --config')
+      config = run_config(source)
+      raw, step = training.read_run_variables(source, args.step)
+      template = model_lib.variable_shapes(model_lib.build(config))
+      variables = checkpoint.check_against(raw, template, f'{source} step {step}')
+      print(f'{source}: step {step}')
+    else:
+      config = config_utils.load_config(args.config or 'xoftr_default')
+      variables = checkpoint.read_weights(source, model_lib.variable_shapes(model_lib.build(config)))
+  except (checkpoint.CheckpointError, FileNotFoundError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 1
   checkpoint.save(args.output, variables, config)
   n = sum(v.size for v in jax.tree.leaves(variables))
-  print(f'wrote {args.output}: {n:,} values')
+  print(f'wrote {args.output}: {n:,} values, SHA-256 {pretrained.sha256(args.output)}')
   return 0
 
 

@@ -144,19 +144,32 @@ def _save(manager, step, state, iterator, metrics=None):
       data=ocp.args.JsonSave(iterator.get_state())), metrics=metrics)
 
 
+def read_run_variables(workdir, step: int | None = None) -> tuple[dict, int]:
+  """-> ({'params', 'batch_stats'} of a train.py run's checkpoint, its step).
+
+  `workdir`: the run's directory (or its `checkpoints/`); `step`: None for the latest.
+  """
+  path = pathlib.Path(workdir)
+  root = path / 'checkpoints' if (path / 'checkpoints').is_dir() else path
+  if not root.is_dir():
+    raise FileNotFoundError(f'{path} is not a train.py run directory')
+  with ocp.CheckpointManager(root, item_names=('state', 'data')) as mngr:
+    steps = mngr.all_steps()
+    if not steps:
+      raise FileNotFoundError(f'no checkpoint in {root}')
+    if step is None:
+      step = mngr.latest_step()
+    elif step not in steps:
+      raise FileNotFoundError(f'no checkpoint of step {step} in {root}; steps: {sorted(steps)}')
+    state = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))['state']
+  return {'params': state['params'], 'batch_stats': state['batch_stats']}, int(step)
+
+
 def _source_variables(path: pathlib.Path, template) -> dict:
   """Flat {(collection, ...): array} in Flax layout from an orbax run, a `.npz` or a `.ckpt`."""
   from flax import traverse_util  # pylint: disable=g-import-not-at-top
-  root = path / 'checkpoints' if (path / 'checkpoints').is_dir() else path
-  if root.is_dir():
-    with ocp.CheckpointManager(root, item_names=('state', 'data')) as mngr:
-      step = mngr.latest_step()
-      if step is None:
-        raise FileNotFoundError(f'init_from: no checkpoint in {root}')
-      restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
-    state = restored['state']
-    return traverse_util.flatten_dict({'params': state['params'],
-                                       'batch_stats': state['batch_stats']})
+  if path.is_dir():
+    return traverse_util.flatten_dict(read_run_variables(path)[0])
   if path.suffix == '.npz':
     return traverse_util.flatten_dict(weights_lib.load(path)[0])
   state = weights_lib.read_torch_state_dict(path)
