@@ -34,3 +34,17 @@ def fixtures_dir() -> pathlib.Path:
 def data_dir() -> pathlib.Path:
   """`../shared/data`: real visible/thermal images (RoadScene, METU samples)."""
   return _require(DATA)
+
+
+@pytest.fixture(scope='module')
+def small_config():
+  """configs/xoftr_small.py: the configuration of the training fixtures."""
+  from xoftr_jax.configs import xoftr_small  # pylint: disable=import-outside-toplevel
+  return xoftr_small.get_config()
+
+
+@pytest.fixture(scope='module')
+def train_step(fixtures_dir):
+  """The official training step's arrays (`train_step.npz`)."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  return dict(np.load(fixtures_dir / 'train_step.npz'))

@@ -6,89 +6,78 @@ import pytest
 
 from xoftr_jax import losses
 from xoftr_jax import supervision
-from xoftr_jax.configs import xoftr_small
 
 GEOMETRY_KEYS = ('depth0', 'depth1', 'K0', 'K1', 'T_0to1', 'T_1to0')
 RTOL = 1e-4
 
 
 @pytest.fixture(scope='module')
-def config():
-  return xoftr_small.get_config()
-
-
-@pytest.fixture(scope='module')
-def step(fixtures_dir):
-  return dict(np.load(fixtures_dir / 'train_step.npz'))
-
-
-@pytest.fixture(scope='module')
-def warp(step):
-  return supervision.DepthPoseWarp(*(jnp.asarray(step[k])
+def warp(train_step):
+  return supervision.DepthPoseWarp(*(jnp.asarray(train_step[k])
                                      for k in GEOMETRY_KEYS))
 
 
-def _loss_inputs(step, extra_windows=0, extra_matches=0):
+def _loss_inputs(train_step, extra_windows=0, extra_matches=0):
   """The official step's loss inputs, optionally with NaN-filled pad slots."""
   def pad(x, extra, fill):
     filler = np.full((extra,) + x.shape[1:], fill, x.dtype)
     return np.concatenate([x, filler])
 
-  num_windows, num_matches = len(step['conf_matrix_fine']), len(step['m_bids'])
+  num_windows, num_matches = len(train_step['conf_matrix_fine']), len(train_step['m_bids'])
   return {
-      'conf_matrix_0_to_1': step['conf_matrix_0_to_1'],
-      'conf_matrix_1_to_0': step['conf_matrix_1_to_0'],
-      'conf_matrix_gt': step['conf_matrix_gt'].astype(bool),
-      'mask0': step['mask0'], 'mask1': step['mask1'],
-      'conf_matrix_fine': pad(step['conf_matrix_fine'], extra_windows, np.nan),
-      'conf_matrix_f_gt': pad(step['conf_matrix_f_gt'], extra_windows, 1.0),
+      'conf_matrix_0_to_1': train_step['conf_matrix_0_to_1'],
+      'conf_matrix_1_to_0': train_step['conf_matrix_1_to_0'],
+      'conf_matrix_gt': train_step['conf_matrix_gt'].astype(bool),
+      'mask0': train_step['mask0'], 'mask1': train_step['mask1'],
+      'conf_matrix_fine': pad(train_step['conf_matrix_fine'], extra_windows, np.nan),
+      'conf_matrix_f_gt': pad(train_step['conf_matrix_f_gt'], extra_windows, 1.0),
       'window_valid': np.arange(num_windows + extra_windows) < num_windows,
-      'mkpts0_f_train': pad(step['mkpts0_f_train'], extra_matches, np.nan),
-      'mkpts1_f_train': pad(step['mkpts1_f_train'], extra_matches, np.nan),
-      'm_bids': pad(step['m_bids'], extra_matches, 7),
+      'mkpts0_f_train': pad(train_step['mkpts0_f_train'], extra_matches, np.nan),
+      'mkpts1_f_train': pad(train_step['mkpts1_f_train'], extra_matches, np.nan),
+      'm_bids': pad(train_step['m_bids'], extra_matches, 7),
       'match_valid': np.arange(num_matches + extra_matches) < num_matches,
   }
 
 
 @pytest.fixture(scope='module')
-def loss_fn(config):
-  return jax.jit(lambda data, warp: losses.xoftr_loss(data, warp, config))
+def loss_fn(small_config):
+  return jax.jit(lambda data, warp: losses.xoftr_loss(data, warp, small_config))
 
 
 @pytest.mark.parametrize('extra', [(0, 0), (9, 13)])
-def test_training_losses_match_official(step, warp, loss_fn, extra):
-  out = loss_fn(_loss_inputs(step, *extra), warp)
+def test_training_losses_match_official(train_step, warp, loss_fn, extra):
+  out = loss_fn(_loss_inputs(train_step, *extra), warp)
   for key in ('loss_c', 'loss_f', 'loss_sub', 'loss'):
-    np.testing.assert_allclose(float(out[key]), float(step[key]), rtol=RTOL,
+    np.testing.assert_allclose(float(out[key]), float(train_step[key]), rtol=RTOL,
                                err_msg=key)
-  assert int(out['num_sub_terms']) == step['n_sub_loss_terms']
-  num = len(step['m_bids'])
+  assert int(out['num_sub_terms']) == train_step['n_sub_loss_terms']
+  num = len(train_step['m_bids'])
   # Same op order as PyTorch (the residual p1^T E p0 cancels, so a different
   # order would show at ~1e-3 relative on the smallest distances).
   np.testing.assert_allclose(np.asarray(out['sub_distance'][:num]),
-                             step['sym_epi_dist'], rtol=1e-5)
+                             train_step['sym_epi_dist'], rtol=1e-5)
   assert np.all(np.asarray(out['sub_distance'][num:]) == np.inf)
 
 
-def test_loss_terms_without_optional_inputs(step, warp, config):
-  data = {k: v for k, v in _loss_inputs(step).items()
+def test_loss_terms_without_optional_inputs(train_step, warp, small_config):
+  data = {k: v for k, v in _loss_inputs(train_step).items()
           if k not in ('window_valid', 'match_valid')}
-  out = jax.jit(lambda d, w: losses.xoftr_loss(d, w, config))(data, warp)
-  np.testing.assert_allclose(float(out['loss']), float(step['loss']), rtol=RTOL)
+  out = jax.jit(lambda d, w: losses.xoftr_loss(d, w, small_config))(data, warp)
+  np.testing.assert_allclose(float(out['loss']), float(train_step['loss']), rtol=RTOL)
   # Without masks the zero-weight GT cells in the padding contribute.
-  unmasked = jax.jit(lambda *c: losses.coarse_loss(*c, config))(
+  unmasked = jax.jit(lambda *c: losses.coarse_loss(*c, small_config))(
       data['conf_matrix_0_to_1'], data['conf_matrix_1_to_0'],
       data['conf_matrix_gt'])
-  assert float(unmasked) > float(step['loss_c'])
+  assert float(unmasked) > float(train_step['loss_c'])
 
 
-def test_loss_gradients_are_finite_and_ignore_padding(step, warp, config):
-  data = _loss_inputs(step, extra_windows=5, extra_matches=6)
+def test_loss_gradients_are_finite_and_ignore_padding(train_step, warp, small_config):
+  data = _loss_inputs(train_step, extra_windows=5, extra_matches=6)
   wrt = ('conf_matrix_0_to_1', 'conf_matrix_1_to_0', 'conf_matrix_fine',
          'mkpts0_f_train', 'mkpts1_f_train')
 
   def total(inputs):
-    return losses.xoftr_loss({**data, **inputs}, warp, config)['loss']
+    return losses.xoftr_loss({**data, **inputs}, warp, small_config)['loss']
 
   grads = jax.jit(jax.grad(total))({k: jnp.asarray(data[k]) for k in wrt})
   for key in wrt:
@@ -99,25 +88,25 @@ def test_loss_gradients_are_finite_and_ignore_padding(step, warp, config):
   np.testing.assert_array_equal(np.asarray(grads['mkpts0_f_train'])[-6:], 0)
   # Only matches below the 1e-4 filter move the keypoints.
   moved = np.abs(np.asarray(grads['mkpts0_f_train'])[:-6]).sum(-1) > 0
-  assert moved.sum() <= step['n_sub_loss_terms']
-  np.testing.assert_array_equal(moved[step['sym_epi_dist'] >= 1e-4], False)
+  assert moved.sum() <= train_step['n_sub_loss_terms']
+  np.testing.assert_array_equal(moved[train_step['sym_epi_dist'] >= 1e-4], False)
 
 
-def test_empty_selections_give_zero_losses(config):
+def test_empty_selections_give_zero_losses(small_config):
   conf = jnp.full((1, 4, 4), 0.25)
   no_gt = jnp.zeros((1, 4, 4), bool)
-  assert float(losses.coarse_loss(conf, conf, no_gt, config)) == 0.0
+  assert float(losses.coarse_loss(conf, conf, no_gt, small_config)) == 0.0
   window = jnp.full((2, 9, 9), 0.5)
-  assert float(losses.fine_loss(window, jnp.zeros((2, 9, 9)), config,
+  assert float(losses.fine_loss(window, jnp.zeros((2, 9, 9)), small_config,
                                 jnp.zeros(2, bool))) == 0.0
   dist = jnp.array([1e-5, 1.0])
   only_far = jnp.array([False, True])
-  assert float(losses.subpixel_loss(dist, config, only_far)) == 0.0
-  np.testing.assert_allclose(float(losses.subpixel_loss(dist, config)),
-                             config.loss.sub_weight * 1e-5, rtol=1e-6)
+  assert float(losses.subpixel_loss(dist, small_config, only_far)) == 0.0
+  np.testing.assert_allclose(float(losses.subpixel_loss(dist, small_config)),
+                             small_config.loss.sub_weight * 1e-5, rtol=1e-6)
 
 
-def test_homography_subpixel_loss_is_finite_and_selects_close_matches(config):
+def test_homography_subpixel_loss_is_finite_and_selects_close_matches(small_config):
   h = jnp.asarray(np.array([[[1.05, 0.01, 4.0], [0.0, 0.97, -2.0],
                              [1e-4, 0.0, 1.0]]]), jnp.float32)
   extent = jnp.array([[640.0, 480.0]])
@@ -129,12 +118,12 @@ def test_homography_subpixel_loss_is_finite_and_selects_close_matches(config):
 
   def loss(pts1):
     dist = losses.subpixel_distance(warp, pts0, pts1, jnp.zeros(3, int), valid)
-    return losses.subpixel_loss(dist, config, valid), dist
+    return losses.subpixel_loss(dist, small_config, valid), dist
 
   (value, dist), grad = jax.jit(jax.value_and_grad(loss, has_aux=True))(pts1)
   dist = np.asarray(dist)
   assert dist[0] < losses.SUBPIXEL_DISTANCE_THR < dist[1]
-  np.testing.assert_allclose(float(value), config.loss.sub_weight * dist[0],
+  np.testing.assert_allclose(float(value), small_config.loss.sub_weight * dist[0],
                              rtol=1e-6)
   grad = np.asarray(grad)
   assert np.isfinite(grad).all() and np.abs(grad[0]).max() > 0
@@ -149,14 +138,14 @@ def pretrain(fixtures_dir):
   return dict(np.load(fixtures_dir / 'pretrain_step.npz'))
 
 
-def test_patchify_is_identical_to_official_target(pretrain, config):
-  fn = jax.jit(lambda image: losses.patchify(image, config))
+def test_patchify_is_identical_to_official_target(pretrain, small_config):
+  fn = jax.jit(lambda image: losses.patchify(image, small_config))
   for i in '01':
     np.testing.assert_array_equal(
         np.asarray(fn(pretrain[f'image{i}_norm'][:, 0])),
         pretrain[f'target{i}'])
   with pytest.raises(ValueError, match='B, H, W'):
-    losses.patchify(jnp.zeros((1, 1, 16, 16)), config)
+    losses.patchify(jnp.zeros((1, 1, 16, 16)), small_config)
 
 
 @pytest.mark.parametrize('extra', [0, 11])

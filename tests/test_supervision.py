@@ -7,62 +7,51 @@ import pytest
 
 from xoftr_jax import homography
 from xoftr_jax import supervision
-from xoftr_jax.configs import xoftr_small
 
 GEOMETRY_KEYS = ('mask0', 'mask1', 'scale0', 'scale1', 'depth0', 'depth1',
                  'K0', 'K1', 'T_0to1', 'T_1to0')
 
 
 @pytest.fixture(scope='module')
-def config():
-  return xoftr_small.get_config()
-
-
-@pytest.fixture(scope='module')
-def step(fixtures_dir):
-  return dict(np.load(fixtures_dir / 'train_step.npz'))
-
-
-@pytest.fixture(scope='module')
-def batch(step):
+def batch(train_step):
   """The data-pipeline batch format: images `[B, H, W]`."""
-  out = {k: jnp.asarray(step[k]) for k in GEOMETRY_KEYS}
-  out['image0'] = jnp.asarray(step['image0'][:, 0])
-  out['image1'] = jnp.asarray(step['image1'][:, 0])
+  out = {k: jnp.asarray(train_step[k]) for k in GEOMETRY_KEYS}
+  out['image0'] = jnp.asarray(train_step['image0'][:, 0])
+  out['image1'] = jnp.asarray(train_step['image1'][:, 0])
   return out
 
 
 @pytest.fixture(scope='module')
-def coarse(batch, config):
-  return jax.jit(lambda b: supervision.compute_supervision_coarse(b, config))(
+def coarse(batch, small_config):
+  return jax.jit(lambda b: supervision.compute_supervision_coarse(b, small_config))(
       batch)
 
 
-def test_coarse_supervision_is_identical_to_official(coarse, step):
+def test_coarse_supervision_is_identical_to_official(coarse, train_step):
   np.testing.assert_array_equal(np.asarray(coarse['conf_matrix_gt']),
-                                step['conf_matrix_gt'].astype(bool))
+                                train_step['conf_matrix_gt'].astype(bool))
   np.testing.assert_array_equal(np.asarray(coarse['spv_w_pt0_i']),
-                                step['spv_w_pt0_i'])
+                                train_step['spv_w_pt0_i'])
   np.testing.assert_array_equal(np.asarray(coarse['spv_pt1_i']),
-                                step['spv_pt1_i'])
-  assert int(coarse['spv_num_gt']) == len(step['spv_b_ids'])
-  assert int(coarse['spv_num_ids']) == step['randint_calls_high'][1]
+                                train_step['spv_pt1_i'])
+  assert int(coarse['spv_num_gt']) == len(train_step['spv_b_ids'])
+  assert int(coarse['spv_num_ids']) == train_step['randint_calls_high'][1]
 
 
-def test_gt_match_ids_reproduce_nonzero_and_gt_pads(coarse, step):
+def test_gt_match_ids_reproduce_nonzero_and_gt_pads(coarse, train_step):
   ids_fn = jax.jit(supervision.gt_match_ids)
   b, i, j = ids_fn(coarse['conf_matrix_gt'],
-                   jnp.arange(len(step['spv_b_ids'])))
-  np.testing.assert_array_equal(b, step['spv_b_ids'])
-  np.testing.assert_array_equal(i, step['spv_i_ids'])
-  np.testing.assert_array_equal(j, step['spv_j_ids'])
+                   jnp.arange(len(train_step['spv_b_ids'])))
+  np.testing.assert_array_equal(b, train_step['spv_b_ids'])
+  np.testing.assert_array_equal(i, train_step['spv_i_ids'])
+  np.testing.assert_array_equal(j, train_step['spv_j_ids'])
   # The recorded GT-pad draw (with repeats) gives the fine-stage GT entries.
   b, i, j = ids_fn(coarse['conf_matrix_gt'],
-                   jnp.asarray(step['gt_pad_indices']))
-  pad = step['is_gt_pad']
-  np.testing.assert_array_equal(b, step['b_ids'][pad])
-  np.testing.assert_array_equal(i, step['i_ids'][pad])
-  np.testing.assert_array_equal(j, step['j_ids'][pad])
+                   jnp.asarray(train_step['gt_pad_indices']))
+  pad = train_step['is_gt_pad']
+  np.testing.assert_array_equal(b, train_step['b_ids'][pad])
+  np.testing.assert_array_equal(i, train_step['i_ids'][pad])
+  np.testing.assert_array_equal(j, train_step['j_ids'][pad])
 
 
 def test_gt_match_ids_random_and_empty():
@@ -77,29 +66,29 @@ def test_gt_match_ids_random_and_empty():
   np.testing.assert_array_equal(got, np.zeros((3, 3), int))
 
 
-def test_fine_supervision_is_identical_to_official(batch, config, step):
-  num = len(step['b_ids'])
+def test_fine_supervision_is_identical_to_official(batch, small_config, train_step):
+  num = len(train_step['b_ids'])
   extra = 7   # padded slots with arbitrary ids must give all-zero windows
-  b_ids = np.concatenate([step['b_ids'], np.ones(extra, int)])
-  i_ids = np.concatenate([step['i_ids'], np.arange(extra) + 100])
-  j_ids = np.concatenate([step['j_ids'], np.arange(extra) + 100])
+  b_ids = np.concatenate([train_step['b_ids'], np.ones(extra, int)])
+  i_ids = np.concatenate([train_step['i_ids'], np.arange(extra) + 100])
+  j_ids = np.concatenate([train_step['j_ids'], np.arange(extra) + 100])
   valid = np.arange(num + extra) < num
   fine = jax.jit(lambda b, *ids: supervision.compute_supervision_fine(
-      b, config, *ids))(batch, b_ids, i_ids, j_ids, valid)
+      b, small_config, *ids))(batch, b_ids, i_ids, j_ids, valid)
   fine = np.asarray(fine)
-  np.testing.assert_array_equal(fine[:num], step['conf_matrix_f_gt'])
+  np.testing.assert_array_equal(fine[:num], train_step['conf_matrix_f_gt'])
   assert not fine[num:].any()
 
 
-def test_depth_and_homography_warps_agree_on_plane_scene(step):
+def test_depth_and_homography_warps_agree_on_plane_scene(train_step):
   """The fixture scene is a plane: the plane homography must warp like depth."""
   depth_warp = supervision.DepthPoseWarp(
-      *(jnp.asarray(step[k]) for k in GEOMETRY_KEYS[4:]))
-  h = step['homography_orig_1from0']
+      *(jnp.asarray(train_step[k]) for k in GEOMETRY_KEYS[4:]))
+  h = train_step['homography_orig_1from0']
   plane_warp = supervision.HomographyWarp(
       jnp.asarray(h, jnp.float32), jnp.asarray(np.linalg.inv(h), jnp.float32),
-      jnp.asarray(step['orig_size0_wh'], jnp.float32),
-      jnp.asarray(step['orig_size1_wh'], jnp.float32))
+      jnp.asarray(train_step['orig_size0_wh'], jnp.float32),
+      jnp.asarray(train_step['orig_size1_wh'], jnp.float32))
   rng = np.random.default_rng(0)
   pts = jnp.asarray(rng.integers(2, 180, (2, 400, 2)), jnp.float32)
   w_depth, valid_depth = jax.jit(lambda w, p: w.warp(p))(depth_warp, pts)
@@ -166,9 +155,9 @@ def _numpy_homography_gt(hs, scale, mask0, mask1, h_img, w_img, stride):
   return conf, margin
 
 
-def test_homography_coarse_gt_matches_numpy(config):
+def test_homography_coarse_gt_matches_numpy(small_config):
   batch, hs, scale, mask0, mask1 = _synthetic_homography_batch()
-  out = jax.jit(lambda b: supervision.compute_supervision_coarse(b, config))(
+  out = jax.jit(lambda b: supervision.compute_supervision_coarse(b, small_config))(
       batch)
   expected, margin = _numpy_homography_gt(hs, scale, mask0, mask1, 96, 128,
                                           8)
@@ -185,15 +174,15 @@ def test_homography_coarse_gt_matches_numpy(config):
   padded_rows = ~mask0[1].ravel()
   assert not conf[1][padded_rows, corner_cell].any()
   official = jax.jit(lambda b: supervision.compute_supervision_coarse(
-      b, config, supervision.warp_from_batch(b, padded_cells_invalid=False)))(
+      b, small_config, supervision.warp_from_batch(b, padded_cells_invalid=False)))(
           batch)
   official = np.asarray(official['conf_matrix_gt'])
   assert official[1][padded_rows, corner_cell].all()
 
 
-def test_homography_fine_gt_of_a_translation(config):
+def test_homography_fine_gt_of_a_translation(small_config):
   """Translation by one coarse cell: each token matches itself (mutual)."""
-  h_img, w_img, stride, win = 64, 64, 8, config.model.fine_window_size
+  h_img, w_img, stride, win = 64, 64, 8, small_config.model.fine_window_size
   s = np.array([1.5, 1.25], np.float32)
   h = np.array([[1, 0, stride * s[0]], [0, 1, 0], [0, 0, 1]], np.float32)
   batch = {
@@ -207,7 +196,7 @@ def test_homography_fine_gt_of_a_translation(config):
   j_ids = i_ids + 1
   b_ids = np.zeros_like(i_ids)
   fine_fn = jax.jit(lambda b, *ids: supervision.compute_supervision_fine(
-      b, config, *ids))
+      b, small_config, *ids))
   fine = np.asarray(fine_fn(batch, b_ids, i_ids, j_ids))
   tokens = np.arange(win * win)
   for m, i in enumerate(i_ids):

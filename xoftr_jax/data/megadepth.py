@@ -56,7 +56,7 @@ def relative_poses(pose0: np.ndarray, pose1: np.ndarray) -> tuple[np.ndarray, np
 _SCENE_KEYS = ('image_paths', 'depth_paths', 'intrinsics', 'poses', 'pair_infos')
 
 
-class MegaDepth(sources.Source):
+class MegaDepth(sources.ScenePairs):
   """All pairs of the listed scenes; one subset per scene for scene-balanced sampling."""
 
   name = 'MegaDepth'
@@ -96,17 +96,6 @@ class MegaDepth(sources.Source):
       raise ValueError(f'MegaDepth: no pair with overlap > {min_overlap_score} in '
                        f'{len(infos)} scenes')
     self.pairs = np.asarray(pairs, np.int64)  # [N, 3] (scene, idx0, idx1)
-
-  def __len__(self) -> int:
-    return len(self.pairs)
-
-  @property
-  def subset_sizes(self) -> tuple[int, ...]:
-    return tuple(np.bincount(self.pairs[:, 0], minlength=len(self.scenes)).tolist())
-
-  @property
-  def signature(self) -> sources.Signature:
-    return sources.Signature(sources.WARP_DEPTH, image_size=self.options.image_size)
 
   def _read_gray(self, path: str, pseudo_thermal: bool, rng: np.random.Generator) -> np.ndarray:
     if self.augment is None:

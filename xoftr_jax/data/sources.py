@@ -63,6 +63,29 @@ class Source(abc.ABC):
     return index
 
 
+class ScenePairs(Source):
+  """Pairs of posed views within scenes: `pairs` `[N, 3]` (scene, idx0, idx1), `scenes` a list.
+
+  Subclasses fill both in `__init__`; consecutive pairs of a scene form one
+  subset for scene-balanced sampling. Depth/pose warps.
+  """
+
+  pairs: np.ndarray
+  scenes: list
+  options: 'ImageOptions'
+
+  def __len__(self) -> int:
+    return len(self.pairs)
+
+  @property
+  def subset_sizes(self) -> tuple[int, ...]:
+    return tuple(np.bincount(self.pairs[:, 0], minlength=len(self.scenes)).tolist())
+
+  @property
+  def signature(self) -> Signature:
+    return Signature(WARP_DEPTH, image_size=self.options.image_size)
+
+
 class ConcatSource(Source):
   """Several sources one after the other (their subsets kept apart)."""
 

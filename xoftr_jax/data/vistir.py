@@ -34,7 +34,7 @@ def undistort(gray: np.ndarray, K: np.ndarray, dist: np.ndarray) -> tuple[np.nda
   return cv2.undistort(gray, K, dist, None, new_K), new_K
 
 
-class VisTir(sources.Source):
+class VisTir(sources.ScenePairs):
   """METU-VisTIR val/test pairs with intrinsics and relative poses (no depth)."""
 
   name = 'VisTir'
@@ -58,17 +58,6 @@ class VisTir(sources.Source):
     if not pairs:
       raise ValueError(f'VisTir: no pairs in {len(infos)} scenes')
     self.pairs = np.asarray(pairs, np.int64)  # [N, 3] (scene, idx0, idx1)
-
-  def __len__(self) -> int:
-    return len(self.pairs)
-
-  @property
-  def subset_sizes(self) -> tuple[int, ...]:
-    return tuple(np.bincount(self.pairs[:, 0], minlength=len(self.scenes)).tolist())
-
-  @property
-  def signature(self) -> sources.Signature:
-    return sources.Signature(sources.WARP_DEPTH, image_size=self.options.image_size)
 
   def load(self, index: int, rng: np.random.Generator) -> dict:
     del rng  # Evaluation data: nothing random.
