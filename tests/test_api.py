@@ -96,9 +96,10 @@ def test_keypoints_are_in_original_pixels(small_matcher):
   assert res['keypoints0'][:, 0].max() > 96
 
 
-def test_cli_requires_weights_and_says_where_they_come_from(capsys):
-  assert cli.main(['match', 'a.png', 'b.png']) == 2
-  assert 'OnderT/XoFTR' in capsys.readouterr().err
+def test_cli_bad_weights_say_where_weights_come_from(tmp_path, capsys):
+  assert cli.main(['match', 'a.png', 'b.png', '--weights', str(tmp_path / 'none.ckpt')]) == 2
+  err = capsys.readouterr().err
+  assert 'does not exist' in err and 'OnderT/XoFTR' in err
 
 
 def test_cli_missing_image_is_an_error(fixtures_dir, capsys, tmp_path):

@@ -1,5 +1,8 @@
 """Python API: `Matcher.from_checkpoint(path).match(image0, image1)`.
 
+`Matcher.from_checkpoint()` without a path loads the weights that ship with the
+package (`xoftr_jax.pretrained`, docs/model_card.md).
+
 Pre-processing follows the official test code: gray, longer side resized to
 `config.preprocess.resize` (0 or None keeps the native size), both sides then
 floored to a multiple of `config.preprocess.df` (8), `/ 255`. Keypoints come
@@ -25,16 +28,16 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from xoftr_jax import checkpoint, config_utils, model as model_lib
+from xoftr_jax import checkpoint, config_utils, model as model_lib, pretrained
 
 log = logging.getLogger(__name__)
 ImageLike = Union[str, os.PathLike, np.ndarray]
 
 WEIGHTS_HELP = (
-    'XoFTR weights are required: the official checkpoints (weights_xoftr_640.ckpt, '
-    'weights_xoftr_840.ckpt) are linked from the official repository OnderT/XoFTR on '
-    'GitHub (README, "Pretrained models weights"); pass the .ckpt or a file converted '
-    'with tools/convert_weights.py.')
+    'Pass the official checkpoints (weights_xoftr_640.ckpt, weights_xoftr_840.ckpt, linked '
+    'from the README of the official repository OnderT/XoFTR on GitHub), a file converted '
+    'with tools/convert_weights.py or written by train.py, or no path for the weights that '
+    'ship with xoftr-jax.')
 
 
 def load_image(image: ImageLike) -> np.ndarray:
@@ -138,15 +141,14 @@ class Matcher:
     return self._compiled[key](self.variables, *args)
 
   @classmethod
-  def from_checkpoint(cls, path, config: ml_collections.ConfigDict | str | None = None) -> 'Matcher':
-    """Loads an official `.ckpt` or a project `.npz`.
+  def from_checkpoint(cls, path=None,
+                      config: ml_collections.ConfigDict | str | None = None) -> 'Matcher':
+    """Loads an official `.ckpt` or a project `.npz`; None: the shipped weights.
 
     `config`: a ConfigDict, a config name/path, or None (the config stored in a
     project file, else `configs/xoftr_default.py`).
     """
-    if path is None:
-      raise ValueError(WEIGHTS_HELP)
-    path = pathlib.Path(path)
+    path = pretrained.path() if path is None else pathlib.Path(path)
     if not path.is_file():
       raise FileNotFoundError(f'weights file {path} does not exist. {WEIGHTS_HELP}')
     if isinstance(config, str):

@@ -118,11 +118,13 @@ class OpenCVMatcher:
 class XoFTRMatcher:
   """xoftr-jax (`xoftr_jax.api.Matcher`) with official or converted weights."""
 
-  def __init__(self, checkpoint: str, config=None):
-    from xoftr_jax import api  # Lazy: the model stack is only needed here.
+  def __init__(self, checkpoint: str | None = None, config=None):
+    """`checkpoint` None: the weights that ship with the package (xoftr_jax.pretrained)."""
+    from xoftr_jax import api, pretrained  # Lazy: the model stack is only needed here.
     self._matcher = api.Matcher.from_checkpoint(checkpoint, config=config)
     self.name = 'xoftr'
-    self.checkpoint = str(checkpoint)
+    self.checkpoint = (str(checkpoint) if checkpoint is not None
+                       else f'{pretrained.DEFAULT} (shipped)')
 
   def settings(self) -> dict[str, Any]:
     # The effective config (the stored or default one when `config` is None).
@@ -275,7 +277,8 @@ def make_matcher(name: str, **kwargs) -> Matcher:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   """The matcher choice and options shared by the benchmark tools."""
   parser.add_argument('--matcher', required=True, choices=sorted(MATCHERS))
-  parser.add_argument('--checkpoint', help='xoftr: official .ckpt or converted weights')
+  parser.add_argument('--checkpoint', help='xoftr: official .ckpt or converted weights '
+                      '(default: the shipped weights)')
   parser.add_argument('--config', help='xoftr: config name or path (default: stored/default)')
   parser.add_argument('--max_keypoints', type=int, help='detector budget (not xoftr)')
 
@@ -283,8 +286,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def from_arguments(args: argparse.Namespace) -> Matcher:
   """The matcher that `add_arguments`' options describe."""
   if args.matcher == 'xoftr':
-    if not args.checkpoint:
-      raise SystemExit('--matcher xoftr needs --checkpoint (official .ckpt or converted weights)')
     return make_matcher('xoftr', checkpoint=args.checkpoint, config=args.config)
   options = {} if args.max_keypoints is None else {'max_keypoints': args.max_keypoints}
   return make_matcher(args.matcher, **options)

@@ -1,0 +1,81 @@
+"""The shipped weights: checksum, default loading, and real matching on the demo pair."""
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from xoftr_jax import api, cli, demo, model as model_lib, pretrained
+
+# Mean corner error (px, on the 741 x 500 photo) that the shipped weights must reach on the demo
+# pair: they reach 6.0 px there; random weights give no usable estimate (docs/model_card.md).
+MAX_CORNER_ERROR = 10.0
+
+
+@pytest.fixture(scope='module')
+def shipped():
+  return api.Matcher.from_checkpoint()
+
+
+def test_shipped_file_matches_its_checksum():
+  path = pretrained.path()
+  assert path.parent == pretrained.WEIGHTS_DIR
+  assert pretrained.sha256(path) == pretrained.SHIPPED[pretrained.DEFAULT].sha256
+  assert path.stat().st_size < 5 * 2 ** 20     # a few MB at most
+
+
+def test_corrupt_or_missing_file_is_refused(tmp_path, monkeypatch):
+  entry = pretrained.SHIPPED[pretrained.DEFAULT]
+  copy = tmp_path / entry.filename
+  shutil.copy(pretrained.path(), copy)
+  monkeypatch.setattr(pretrained, 'WEIGHTS_DIR', tmp_path)
+  data = bytearray(copy.read_bytes())
+  data[len(data) // 2] ^= 0xFF
+  copy.write_bytes(bytes(data))
+  with pytest.raises(ValueError, match='corrupt'):
+    api.Matcher.from_checkpoint()
+  copy.unlink()
+  with pytest.raises(FileNotFoundError, match='reinstall'):
+    pretrained.path()
+  with pytest.raises(ValueError, match='unknown shipped weights'):
+    pretrained.path('nope')
+
+
+def test_default_loading_uses_the_stored_config(shipped):
+  assert tuple(shipped.config.model.resnet.block_dims) == (16, 28, 32)
+  assert shipped.config.preprocess.resize == 320
+
+
+def test_example_pair_is_deterministic_and_cross_modal():
+  rgb = demo.io.read_image(demo.example_photo_path(), color=True)
+  a, b = demo.example_pair(rgb, seed=3), demo.example_pair(rgb, seed=3)
+  for x, y in zip(a, b):
+    np.testing.assert_array_equal(x, y)
+  visible, thermal, h = a
+  assert visible.shape == thermal.shape == rgb.shape[:2] and h.shape == (3, 3)
+  assert np.abs(visible.astype(float) - thermal).mean() > 2      # not the same image
+  with pytest.raises(ValueError, match='uint8 RGB'):
+    demo.example_pair(visible)
+
+
+def test_shipped_weights_recover_the_demo_homography(shipped):
+  sample = demo.run(shipped)
+  assert sample.num_inliers >= 50, sample.num_inliers
+  assert sample.corner_error < MAX_CORNER_ERROR, sample.corner_error
+
+
+def test_random_weights_do_not(shipped):
+  random = api.Matcher(model_lib.init_variables(shipped.net, jax.random.PRNGKey(0)), shipped.config)
+  sample = demo.run(random)
+  assert not sample.corner_error < 5 * MAX_CORNER_ERROR, sample.corner_error
+
+
+def test_cli_defaults_to_the_shipped_weights(tmp_path, capsys):
+  plot = tmp_path / 'demo.png'
+  assert cli.main(['demo', '--plot', str(plot)]) == 0
+  out = capsys.readouterr().out
+  assert 'homography mean corner error' in out and plot.stat().st_size > 10_000
+  error = float(out.split('corner error ')[1].split(' px')[0])
+  assert error < MAX_CORNER_ERROR, out
+  assert cli.main(['demo', '--image', str(tmp_path / 'missing.jpg')]) == 2
+  assert 'cannot read image' in capsys.readouterr().err

@@ -1,0 +1,55 @@
+"""The weights that ship inside the package, checked by SHA-256 before use.
+
+`path()` is what `Matcher.from_checkpoint(None)` and the CLI without
+`--weights` load. The model card (configuration, data, training, evaluation,
+limits) is docs/model_card.md; configs/xoftr_tiny_roadscene.py reproduces the
+training.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import pathlib
+
+WEIGHTS_DIR = pathlib.Path(__file__).resolve().parent / 'weights'
+
+
+@dataclasses.dataclass(frozen=True)
+class ShippedWeights:
+  filename: str   # under xoftr_jax/weights/, the project's .npz format (config inside)
+  sha256: str
+  summary: str
+
+
+SHIPPED = {
+    'xoftr_tiny_roadscene': ShippedWeights(
+        filename='xoftr_tiny_roadscene.npz',
+        sha256='63fdba7e770747628a88f6221632767076427cfb1c6a4f95bb70585e1f33409b',
+        summary='tiny XoFTR (0.18 M parameters) trained from scratch on the RoadScene train split '
+                'and pseudo-thermal visible images, 320 px; docs/model_card.md'),
+}
+DEFAULT = 'xoftr_tiny_roadscene'
+
+
+def sha256(path: str | pathlib.Path) -> str:
+  digest = hashlib.sha256()
+  with open(path, 'rb') as f:
+    for block in iter(lambda: f.read(1 << 20), b''):
+      digest.update(block)
+  return digest.hexdigest()
+
+
+def path(name: str = DEFAULT) -> pathlib.Path:
+  """The verified file of the shipped weights `name` (see `SHIPPED`)."""
+  if name not in SHIPPED:
+    raise ValueError(f'unknown shipped weights {name!r}; known: {sorted(SHIPPED)}')
+  entry = SHIPPED[name]
+  file = WEIGHTS_DIR / entry.filename
+  if not file.is_file():
+    raise FileNotFoundError(f'the shipped weights file {file} is missing: the installation is '
+                            'incomplete (reinstall xoftr-jax)')
+  found = sha256(file)
+  if found != entry.sha256:
+    raise ValueError(f'the shipped weights file {file} is corrupt: SHA-256 {found}, expected '
+                     f'{entry.sha256} (reinstall xoftr-jax)')
+  return file
