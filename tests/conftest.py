@@ -1,4 +1,5 @@
 """Shared test fixtures: where ../shared is, and skipping cleanly without it."""
+import importlib.util
 import os
 import pathlib
 import tempfile
@@ -48,3 +49,14 @@ def train_step(fixtures_dir):
   """The official training step's arrays (`train_step.npz`)."""
   import numpy as np  # pylint: disable=import-outside-toplevel
   return dict(np.load(fixtures_dir / 'train_step.npz'))
+
+
+@pytest.fixture(scope='session')
+def load_tool():
+  """`load_tool(name)` -> the module `tools/<name>.py` (the tools are scripts, not a package)."""
+  def load(name: str):
+    spec = importlib.util.spec_from_file_location(name, REPO / 'tools' / f'{name}.py')
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+  return load

@@ -148,14 +148,10 @@ def test_other_architecture_is_named(fixtures_dir, small):
     checkpoint.read_weights(fixtures_dir / 'xoftr_small_random.ckpt', default)
 
 
-def test_own_format_round_trip_and_convert_tool(fixtures_dir, small, tmp_path):
-  import importlib.util, pathlib
+def test_own_format_round_trip_and_convert_tool(fixtures_dir, small, tmp_path, load_tool):
   _, template, state = small
   v = checkpoint.from_torch_state_dict(state, template)
-  tool = pathlib.Path(__file__).resolve().parents[1] / 'tools' / 'convert_weights.py'
-  spec = importlib.util.spec_from_file_location('convert_weights', tool)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
+  mod = load_tool('convert_weights')
   out = tmp_path / 'small.npz'
   assert mod.main([str(fixtures_dir / 'xoftr_small_random.ckpt'), str(out), '--config', 'xoftr_small']) == 0
   loaded, cfg = checkpoint.load(out)

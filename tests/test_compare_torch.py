@@ -1,19 +1,10 @@
 """tools/compare_torch.py without torch: its match-agreement metrics and variant parsing."""
-import importlib.util
-import pathlib
-
 import numpy as np
 import pytest
 
-TOOL = pathlib.Path(__file__).resolve().parents[1] / 'tools' / 'compare_torch.py'
-
-
 @pytest.fixture(scope='module')
-def tool():
-  spec = importlib.util.spec_from_file_location('compare_torch', TOOL)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
+def tool(load_tool):
+  return load_tool('compare_torch')
 
 
 def _result(final, shift=0.0):

@@ -125,16 +125,8 @@ def test_unaligned_pair_is_rejected():
     bench.HomographyProtocol(warped='thermal')
 
 
-def _load_tool(name):
-  spec = importlib.util.spec_from_file_location(
-      name, bench.pathlib.Path(__file__).resolve().parents[1] / 'tools' / f'{name}.py')
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
-
-
-def test_eval_homography_tool_writes_json_table_and_pictures(roadscene, tmp_path):
-  tool = _load_tool('eval_homography')
+def test_eval_homography_tool_writes_json_table_and_pictures(roadscene, tmp_path, load_tool):
+  tool = load_tool('eval_homography')
   tool.main(['--matcher', 'orb', '--data_root', str(roadscene), '--max_pairs', '2',
              '--num_homographies', '2', '--out_dir', str(tmp_path), '--num_figures', '1'])
   results = report.read_results(tmp_path / 'orb' / 'results.json', ('corner_error',))

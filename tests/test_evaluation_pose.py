@@ -7,7 +7,6 @@ view id, which lets an oracle matcher return the exact projections of the 3D
 points into the images it is given (after the benchmark's own undistortion
 and resize).
 """
-import importlib.util
 import pathlib
 
 import cv2
@@ -157,13 +156,10 @@ def test_sets_average_their_scenes_aucs():
   assert summary['sets']['a_x']['num_pairs'] == 3
 
 
-def test_eval_pose_tool_runs_and_counts_failures(dataset, tmp_path):
+def test_eval_pose_tool_runs_and_counts_failures(dataset, tmp_path, load_tool):
   """SIFT finds nothing on the constant synthetic images: every pair fails."""
   root, _ = dataset
-  spec = importlib.util.spec_from_file_location(
-      'eval_pose', pathlib.Path(__file__).resolve().parents[1] / 'tools' / 'eval_pose.py')
-  tool = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(tool)
+  tool = load_tool('eval_pose')
   tool.main(['--data_root', str(root), '--matcher', 'sift', '--out_dir', str(tmp_path),
              '--num_figures', '0'])
   results = report.read_results(tmp_path / 'sift' / 'results.json', ('R_err', 't_err', 'pose_error'))

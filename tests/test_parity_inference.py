@@ -77,12 +77,9 @@ def test_no_coarse_match_and_fine_fallback(checks):
           'zero_matches/fallback/mkpts0_f', 'zero_matches/fallback/mconf_f'} <= names
 
 
-def test_check_reference_tool_exit_status(fixtures_dir, tmp_path, capsys):
-  import importlib.util, pathlib, shutil
-  tool = pathlib.Path(__file__).resolve().parents[1] / 'tools' / 'check_reference.py'
-  spec = importlib.util.spec_from_file_location('check_reference', tool)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
+def test_check_reference_tool_exit_status(fixtures_dir, tmp_path, capsys, load_tool):
+  import shutil
+  mod = load_tool('check_reference')
   # A directory without fixtures is an error, not a silent pass.
   assert mod.main([str(tmp_path)]) == 1
   # A corrupted fixture (a final keypoint moved by 0.01 px) must fail.

@@ -79,13 +79,8 @@ def test_pretraining_step(checks):
   assert all(c.max_rel <= 1e-4 for c in group)
 
 
-def test_check_reference_tool_runs_the_training_suite(tmp_path, monkeypatch, capsys):
-  import importlib.util
-  import pathlib
-  tool = pathlib.Path(__file__).resolve().parents[1] / 'tools' / 'check_reference.py'
-  spec = importlib.util.spec_from_file_location('check_reference', tool)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
+def test_check_reference_tool_runs_the_training_suite(tmp_path, monkeypatch, capsys, load_tool):
+  mod = load_tool('check_reference')
   assert mod.main([str(tmp_path)]) == 1                      # not a fixture directory
   (tmp_path / 'small_config.json').write_text('{}')
   assert mod.main([str(tmp_path)]) == 1                      # no fixture files

@@ -205,14 +205,13 @@ def _train_cmd(workdir, root):
 
 
 def _final_params(workdir):
-  import orbax.checkpoint as ocp
-  with ocp.CheckpointManager(workdir / 'checkpoints', item_names=('state', 'data')) as mngr:
-    assert mngr.latest_step() == 6
-    restored = mngr.restore(6, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
-  return restored['state']['params']
+  from xoftr_jax import training
+  variables, step = training.read_run_variables(workdir)
+  assert step == 6
+  return variables['params']
 
 
-def test_train_py_end_to_end_and_bit_identical_resume_after_sigkill(pairs, tmp_path):
+def test_train_py_end_to_end_and_bit_identical_resume_after_sigkill(pairs, tmp_path, load_tool):
   """train.py from the command line: a full 6-step run (validation, TensorBoard, last and best
   checkpoints), and a run killed with SIGKILL after its step-3 checkpoint, then resumed."""
   full, killed = tmp_path / 'full', tmp_path / 'killed'
@@ -238,16 +237,12 @@ def test_train_py_end_to_end_and_bit_identical_resume_after_sigkill(pairs, tmp_p
   a, b = _final_params(full), _final_params(killed)
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
     np.testing.assert_array_equal(x, y)
-  _check_run_export(full, a, tmp_path)
+  _check_run_export(load_tool('convert_weights'), full, a, tmp_path)
 
 
-def _check_run_export(workdir, params, tmp_path):
+def _check_run_export(tool, workdir, params, tmp_path):
   """tools/convert_weights.py turns the run into a .npz with its model config, which the API loads."""
-  import importlib.util
   from xoftr_jax import api, checkpoint
-  spec = importlib.util.spec_from_file_location('convert_weights', REPO / 'tools' / 'convert_weights.py')
-  tool = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(tool)
   out = tmp_path / 'run.npz'
   assert tool.main([str(workdir), str(out), '--step', '3']) == 0
   assert tool.main([str(workdir), str(out)]) == 0
