@@ -31,3 +31,26 @@ def test_unknown_config_is_a_clear_error(tmp_path):
     config_utils.load_config(str(tmp_path / 'missing.py'))
   with pytest.raises(ValueError, match='denser'):
     config_utils.from_official({'fine': {'denser': True}})
+
+
+def test_overrides_set_dotted_keys_on_a_copy():
+  base = config_utils.load_config('xoftr_tiny')
+  key, value = config_utils.parse_override('model.match_coarse.thr=0.5')
+  changed = config_utils.apply_overrides(base, {key: value, 'preprocess.resize': 640})
+  assert changed.model.match_coarse.thr == 0.5 and changed.preprocess.resize == 640
+  assert base.preprocess.resize == 320 and base.model.match_coarse.thr != 0.5
+  assert config_utils.parse_override('model.dtype=bfloat16') == ('model.dtype', 'bfloat16')
+  assert config_utils.parse_override('m.window=(5, 5)') == ('m.window', (5, 5))
+
+
+@pytest.mark.parametrize('overrides, message', [
+    ({'model.no_such_key': 1}, "unknown config key 'model.no_such_key'"),
+    ({'nothing.here': 1}, "no 'nothing'"),
+    ({'model.match_coarse.thr.deeper': 1}, 'unknown config key'),
+    ({'preprocess.resize': 'large'}, "config key 'preprocess.resize'"),
+])
+def test_bad_overrides_name_the_key(overrides, message):
+  with pytest.raises(ValueError, match=message):
+    config_utils.apply_overrides(config_utils.load_config('xoftr_tiny'), overrides)
+  with pytest.raises(ValueError, match='key=value'):
+    config_utils.parse_override('preprocess.resize')

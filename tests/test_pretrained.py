@@ -5,7 +5,7 @@ import jax
 import numpy as np
 import pytest
 
-from xoftr_jax import api, cli, demo, model as model_lib, pretrained
+from xoftr_jax import api, checkpoint, cli, demo, model as model_lib, pretrained
 
 # Mean corner error (px, on the 741 x 500 photo) that the shipped weights must reach on the demo
 # pair: they reach 6.0 px there; random weights give no usable estimate (docs/model_card.md).
@@ -44,6 +44,20 @@ def test_corrupt_or_missing_file_is_refused(tmp_path, monkeypatch):
 def test_default_loading_uses_the_stored_config(shipped):
   assert tuple(shipped.config.model.resnet.block_dims) == (16, 28, 32)
   assert shipped.config.preprocess.resize == 320
+
+
+def test_overrides_apply_to_the_stored_config_and_the_file_is_read_once(shipped, monkeypatch):
+  reads = []
+  load = checkpoint.load
+  monkeypatch.setattr(checkpoint, 'load', lambda path: reads.append(path) or load(path))
+  matcher = api.Matcher.from_checkpoint(overrides={'preprocess.resize': 256,
+                                                   'model.match_coarse.thr': 0.5})
+  assert len(reads) == 1
+  assert matcher.config.preprocess.resize == 256 and matcher.config.model.match_coarse.thr == 0.5
+  assert tuple(matcher.config.model.resnet.block_dims) == (16, 28, 32)
+  assert shipped.config.preprocess.resize == 320   # the stored config itself is untouched
+  with pytest.raises(ValueError, match='unknown config key'):
+    api.Matcher.from_checkpoint(overrides={'preprocess.size': 256})
 
 
 def test_example_pair_is_deterministic_and_cross_modal():

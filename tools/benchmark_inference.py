@@ -22,7 +22,6 @@ fine process + fine matching): wall and process CPU seconds (the sum of both
 cores' time), GFLOP and GFLOP per CPU-second.
 """
 import argparse
-import ast
 import json
 import pathlib
 import resource
@@ -32,23 +31,6 @@ import sys
 import time
 
 SHARED = pathlib.Path(__file__).resolve().parents[2] / 'shared'
-
-
-def apply_overrides(config, overrides):
-  """`key=value` strings (dotted config keys, Python literals) applied to `config`."""
-  for item in overrides:
-    key, _, value = item.partition('=')
-    node = config
-    *parents, leaf = key.split('.')
-    for p in parents:
-      node = node[p]
-    if leaf not in node:
-      raise ValueError(f'unknown config key {key}')
-    try:
-      node[leaf] = ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-      node[leaf] = value
-  return config
 
 
 def load_inputs(h, w, batch, random: bool):
@@ -155,7 +137,8 @@ def measure(args, h, w) -> dict:
   import numpy as np
   from xoftr_jax import checkpoint, config_utils, model as model_lib
 
-  config = apply_overrides(config_utils.load_config(args.config), args.set)
+  config = config_utils.apply_overrides(config_utils.load_config(args.config),
+                                        dict(map(config_utils.parse_override, args.set)))
   config.model.match_coarse.max_matches = args.max_matches or config.model.match_coarse.max_matches
   net = model_lib.build(config)
   variables = (checkpoint.read_weights(args.weights, model_lib.variable_shapes(net)) if args.weights

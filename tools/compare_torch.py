@@ -33,7 +33,6 @@ overflowed `max_matches` are listed.
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import pathlib
 import resource
@@ -83,17 +82,9 @@ def load_pairs(fixtures: pathlib.Path, data: pathlib.Path, size, num_metu: int) 
 
 def parse_overrides(spec: str) -> tuple[str, dict]:
   """'name:key=value,key=value' -> (name, {dotted key: python value})."""
+  from xoftr_jax import config_utils
   name, _, rest = spec.partition(':')
-  overrides = {}
-  for item in filter(None, rest.split(',')):
-    key, eq, value = item.partition('=')
-    if not eq:
-      raise ValueError(f'variant override {item!r} is not key=value')
-    try:
-      overrides[key] = ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-      overrides[key] = value
-  return name, overrides
+  return name, dict(map(config_utils.parse_override, filter(None, rest.split(','))))
 
 
 # ----------------------------------------------------------------------------- workers
@@ -111,15 +102,7 @@ def jax_worker(job: dict) -> dict:
   import jax.numpy as jnp
   from xoftr_jax import checkpoint, config_utils, model as model_lib
 
-  config = config_utils.load_config(job['config'])
-  for key, value in job['overrides'].items():
-    node = config
-    *parents, leaf = key.split('.')
-    for p in parents:
-      node = node[p]
-    if leaf not in node:
-      raise ValueError(f'unknown config key {key}')
-    node[leaf] = type(node[leaf])(value) if isinstance(node[leaf], (int, float)) else value
+  config = config_utils.apply_overrides(config_utils.load_config(job['config']), job['overrides'])
   net = model_lib.build(config)
   variables = checkpoint.read_weights(job['weights'], model_lib.variable_shapes(net))
   rss_loaded = _rss_mib()

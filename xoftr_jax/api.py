@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import os
 import pathlib
-from typing import Union
+from typing import Any, Mapping, Union
 
 import cv2
 import jax
@@ -99,12 +99,6 @@ def bucket_shape(shape, multiple: int) -> tuple[int, int]:
   return tuple(-(-n // multiple) * multiple for n in shape[:2])
 
 
-def config_for_weights(path) -> ml_collections.ConfigDict:
-  """The config stored in a project `.npz`, else `configs/xoftr_default.py`."""
-  stored = checkpoint.load(path)[1] if pathlib.Path(path).suffix == '.npz' else None
-  return ml_collections.ConfigDict(stored) if stored else config_utils.load_config()
-
-
 class Matcher:
   """A jit-compiled XoFTR matcher with loaded weights.
 
@@ -141,22 +135,27 @@ class Matcher:
     return self._compiled[key](self.variables, *args)
 
   @classmethod
-  def from_checkpoint(cls, path=None,
-                      config: ml_collections.ConfigDict | str | None = None) -> 'Matcher':
+  def from_checkpoint(cls, path=None, config: ml_collections.ConfigDict | str | None = None,
+                      overrides: Mapping[str, Any] | None = None) -> 'Matcher':
     """Loads an official `.ckpt` or a project `.npz`; None: the shipped weights.
 
     `config`: a ConfigDict, a config name/path, or None (the config stored in a
-    project file, else `configs/xoftr_default.py`).
+    project file, else `configs/xoftr_default.py`). `overrides`: dotted keys set
+    on top of it, e.g. `{'preprocess.resize': 640, 'model.match_coarse.thr': 0.3}`.
+    The file is read once.
     """
     path = pretrained.path() if path is None else pathlib.Path(path)
     if not path.is_file():
       raise FileNotFoundError(f'weights file {path} does not exist. {WEIGHTS_HELP}')
     if isinstance(config, str):
       config = config_utils.load_config(config)
+    variables, stored = checkpoint.load(path) if path.suffix == '.npz' else (None, None)
     if config is None:
-      config = config_for_weights(path)
-    net = model_lib.build(config)
-    variables = checkpoint.read_weights(path, model_lib.variable_shapes(net))
+      config = ml_collections.ConfigDict(stored) if stored else config_utils.load_config()
+    config = config_utils.apply_overrides(config, overrides)
+    template = model_lib.variable_shapes(model_lib.build(config))
+    variables = (checkpoint.check_against(variables, template, str(path)) if variables is not None
+                 else checkpoint.read_weights(path, template))
     return cls(variables, config)
 
   def prepare(self, image: ImageLike):

@@ -15,19 +15,12 @@ import numpy as np
 
 def _matcher(args):
   """The `api.Matcher` that the shared options describe (weights, config, thresholds)."""
-  from xoftr_jax import api, config_utils, pretrained
-  weights = args.weights or pretrained.path()
-  config = (config_utils.load_config(args.config) if args.config
-            else api.config_for_weights(weights))
-  if args.resize is not None:
-    config.preprocess.resize = args.resize
-  if args.coarse_threshold is not None:
-    config.model.match_coarse.thr = args.coarse_threshold
-  if args.fine_threshold is not None:
-    config.model.fine.thr = args.fine_threshold
-  if args.max_matches is not None:
-    config.model.match_coarse.max_matches = args.max_matches
-  return api.Matcher.from_checkpoint(weights, config)
+  from xoftr_jax import api
+  options = {'preprocess.resize': args.resize, 'model.match_coarse.thr': args.coarse_threshold,
+             'model.fine.thr': args.fine_threshold,
+             'model.match_coarse.max_matches': args.max_matches}
+  return api.Matcher.from_checkpoint(args.weights, args.config,
+                                     {k: v for k, v in options.items() if v is not None})
 
 
 def _report(args, result, seconds: float, image0, image1, text=None) -> None:

@@ -1,9 +1,12 @@
-"""Loading configs: by name or path, and from the official (lower-cased yacs) config dict."""
+"""Loading configs: by name or path, dotted-key overrides, and from the official
+(lower-cased yacs) config dict."""
 from __future__ import annotations
 
+import ast
 import importlib
 import importlib.util
 import pathlib
+from typing import Any, Mapping
 
 import ml_collections
 
@@ -32,6 +35,45 @@ def load_config(name_or_path: str = 'xoftr_default') -> ml_collections.ConfigDic
       raise ValueError(f'unknown config {name_or_path!r}: give a name in configs/ '
                        '(xoftr_default, xoftr_small) or a path to a .py config') from e
   return module.get_config()
+
+
+def parse_value(text: str) -> Any:
+  """A command-line value: the Python literal it spells (`64`, `0.3`, `(1, 2)`), else the text."""
+  try:
+    return ast.literal_eval(text)
+  except (ValueError, SyntaxError):
+    return text
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+  """'model.fine_chunk=64' -> ('model.fine_chunk', 64)."""
+  key, eq, value = item.partition('=')
+  if not eq or not key:
+    raise ValueError(f'config override {item!r} is not key=value')
+  return key, parse_value(value)
+
+
+def apply_overrides(config: ml_collections.ConfigDict,
+                    overrides: Mapping[str, Any] | None) -> ml_collections.ConfigDict:
+  """A copy of `config` with dotted keys set, e.g. `{'model.match_coarse.thr': 0.3}`.
+
+  An unknown key, or a value of the wrong type, raises ValueError naming the key.
+  """
+  config = ml_collections.ConfigDict(config.to_dict())
+  for key, value in (overrides or {}).items():
+    node = config
+    *parents, leaf = key.split('.')
+    for depth, name in enumerate(parents):
+      if not isinstance(node, ml_collections.ConfigDict) or name not in node:
+        raise ValueError(f'unknown config key {key!r}: no {".".join(parents[:depth + 1])!r}')
+      node = node[name]
+    if not isinstance(node, ml_collections.ConfigDict) or leaf not in node:
+      raise ValueError(f'unknown config key {key!r}')
+    try:
+      node[leaf] = value
+    except TypeError as e:
+      raise ValueError(f'config key {key!r}: {e}') from e
+  return config
 
 
 def from_official(official: dict) -> ml_collections.ConfigDict:
