@@ -24,7 +24,7 @@ class ShippedWeights:
 SHIPPED = {
     'xoftr_tiny_roadscene': ShippedWeights(
         filename='xoftr_tiny_roadscene.npz',
-        sha256='63fdba7e770747628a88f6221632767076427cfb1c6a4f95bb70585e1f33409b',
+        sha256='5e9e2181d1249271c94cf0242661753581a45a50e7dc1ef182f0ab5f63116bc8',
         summary='tiny XoFTR (0.18 M parameters) trained from scratch on the RoadScene train split '
                 'and pseudo-thermal visible images, 320 px; docs/model_card.md'),
 }
