@@ -13,6 +13,6 @@ def test_shifted_dot_formulations_equal_the_convolution(load_tool, name):
   want = tool.conv(x, w, jnp.float32)
   got = getattr(tool, name)(x, w)
   assert got.shape == want.shape == (1, 6, 7, 5)
-  np.testing.assert_allclose(got, want, rtol=0, atol=0.05 * float(jnp.abs(want).max()))
+  np.testing.assert_allclose(got, want, rtol=0, atol=0.01 * float(jnp.abs(want).max()))
   # A wrong tap order would be far off: transposing the kernel's spatial axes breaks it.
   assert float(jnp.abs(getattr(tool, name)(x, w.transpose(1, 0, 2, 3)) - want).max()) > 0.2

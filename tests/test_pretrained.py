@@ -46,8 +46,8 @@ def test_default_loading_uses_the_stored_config(shipped):
   assert shipped.config.preprocess.resize == 320
 
 
-def test_overrides_apply_to_the_stored_config_and_the_file_is_read_once(shipped, monkeypatch):
-  reads = []
+def test_overrides_apply_to_the_stored_config_and_the_file_is_parsed_once(shipped, monkeypatch):
+  reads = []   # checkpoint.load calls; pretrained.path() also hashes the file, on purpose
   load = checkpoint.load
   monkeypatch.setattr(checkpoint, 'load', lambda path: reads.append(path) or load(path))
   matcher = api.Matcher.from_checkpoint(overrides={'preprocess.resize': 256,

@@ -6,7 +6,7 @@ installs it; read from the installed files, skimage itself is not imported) or
 any RGB image. With seed 1 (the default) the shipped weights recover the
 homography within about 6 px. That photo and seed were picked by trying six of
 scikit-image's photos with four seeds each: the shipped tiny model gets between
-3 and 72 px of corner error on them (docs/model_card.md). It is a demo, not a
+1.6 and 41 px of corner error on them (docs/model_card.md). It is a demo, not a
 benchmark; the RoadScene table is. Image0 is the photo in gray;
 image1 is the photo rendered pseudo-thermal (`data.augment.pseudo_thermal`, the
 training augmentation) and warped by a random homography in the paper's ranges
