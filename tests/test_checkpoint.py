@@ -161,3 +161,20 @@ def test_own_format_round_trip_and_convert_tool(fixtures_dir, small, tmp_path, l
   assert mod.main([str(fixtures_dir / 'xoftr_small_random.ckpt'), str(tmp_path / 'x.npz')]) == 1
   with np.load(out) as z:
     assert not any(z[k].dtype == object for k in z.files)   # no pickled objects
+
+
+def test_convert_tool_stores_inference_settings(fixtures_dir, tmp_path, load_tool, capsys):
+  """`--set` changes the stored config (what the API then uses); a bad key names itself."""
+  from xoftr_jax import api
+  mod = load_tool('convert_weights')
+  ckpt, out = str(fixtures_dir / 'xoftr_small_random.ckpt'), tmp_path / 'set.npz'
+  assert mod.main([ckpt, str(out), '--config', 'xoftr_small',
+                   '--set', 'model.match_coarse.border_rm=0', '--set', 'model.fine.thr=0.05']) == 0
+  _, cfg = checkpoint.load(out)
+  assert (cfg['model']['match_coarse']['border_rm'], cfg['model']['fine']['thr']) == (0, 0.05)
+  matcher = api.Matcher.from_checkpoint(out)
+  assert matcher.config.model.match_coarse.border_rm == 0
+  assert mod.main([ckpt, str(tmp_path / 'bad.npz'), '--config', 'xoftr_small',
+                   '--set', 'model.match_coarse.border=0']) == 1
+  assert "'model.match_coarse.border'" in capsys.readouterr().err
+  assert not (tmp_path / 'bad.npz').exists()

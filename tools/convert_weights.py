@@ -2,7 +2,8 @@
 checkpoint or from a train.py run.
 
     python tools/convert_weights.py weights_xoftr_640.ckpt xoftr_640.npz [--config xoftr_default]
-    python tools/convert_weights.py runs/tiny tiny.npz [--step 2400]
+    python tools/convert_weights.py runs/tiny tiny.npz [--step 2400] \
+        [--set model.match_coarse.border_rm=0 ...]
 
 A run directory gives its latest (or `--step`) orbax checkpoint and the model
 config it was trained with (its config.json: model, loss, preprocess). The
@@ -10,6 +11,11 @@ output `.npz` stores the Flax variables and that config; load it with
 `Matcher.from_checkpoint('xoftr_640.npz')` or `--weights xoftr_640.npz`. The
 SHA-256 of the output is printed (the shipped weights' checksum,
 xoftr_jax/pretrained.py).
+
+`--set key=value` (repeatable) changes the stored config, for inference
+settings chosen after training (e.g. the shipped weights' `border_rm`,
+docs/model_card.md); a key the config lacks, or a value of the wrong type, is
+an error naming the key.
 """
 import argparse
 import json
@@ -40,23 +46,31 @@ def main(argv=None) -> int:
   parser.add_argument('--config', help='official .ckpt: config name in configs/ or path '
                       '(default xoftr_default); a run brings its own')
   parser.add_argument('--step', type=int, help='run directory: this checkpoint step (default: latest)')
+  parser.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                      help='store this config value with the weights (repeatable), '
+                      'e.g. model.match_coarse.border_rm=0')
   args = parser.parse_args(argv)
   if not args.output.endswith('.npz'):
     parser.error('the output file must end in .npz')
   source = pathlib.Path(args.input)
   try:
+    overrides = dict(config_utils.parse_override(item) for item in args.set)
+  except ValueError as e:
+    parser.error(str(e))
+  try:
     if source.is_dir():
       if args.config:
         parser.error('a run directory brings its own config; drop --config')
-      config = run_config(source)
+      config = config_utils.apply_overrides(run_config(source), overrides)
       raw, step = training.read_run_variables(source, args.step)
       template = model_lib.variable_shapes(model_lib.build(config))
       variables = checkpoint.check_against(raw, template, f'{source} step {step}')
       print(f'{source}: step {step}')
     else:
-      config = config_utils.load_config(args.config or 'xoftr_default')
+      config = config_utils.apply_overrides(
+          config_utils.load_config(args.config or 'xoftr_default'), overrides)
       variables = checkpoint.read_weights(source, model_lib.variable_shapes(model_lib.build(config)))
-  except (checkpoint.CheckpointError, FileNotFoundError) as e:
+  except (checkpoint.CheckpointError, FileNotFoundError, ValueError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 1
   checkpoint.save(args.output, variables, config)
