@@ -149,14 +149,12 @@ class Matcher:
       raise FileNotFoundError(f'weights file {path} does not exist. {WEIGHTS_HELP}')
     if isinstance(config, str):
       config = config_utils.load_config(config)
-    variables, stored = checkpoint.load(path) if path.suffix == '.npz' else (None, None)
+    weights = checkpoint.open_weights(path)
     if config is None:
-      config = ml_collections.ConfigDict(stored) if stored else config_utils.load_config()
+      config = (ml_collections.ConfigDict(weights.config) if weights.config
+                else config_utils.load_config())
     config = config_utils.apply_overrides(config, overrides)
-    template = model_lib.variable_shapes(model_lib.build(config))
-    variables = (checkpoint.check_against(variables, template, str(path)) if variables is not None
-                 else checkpoint.read_weights(path, template))
-    return cls(variables, config)
+    return cls(weights.for_model(model_lib.variable_shapes(model_lib.build(config))), config)
 
   def prepare(self, image: ImageLike):
     """-> (model input `[1, h, w, 1]`, scale `[1, 2]`, the original gray image)."""

@@ -18,6 +18,7 @@ variables plus a JSON header with the format version and the model config.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import pickle
@@ -282,10 +283,30 @@ def check_against(variables: Mapping[str, Any], template: Mapping[str, Any], sou
   return traverse_util.unflatten_dict({k: np.asarray(v).astype(want[k].dtype) for k, v in have.items()})
 
 
-def read_weights(path, template: Mapping[str, Any]) -> dict:
-  """Variables for `template` from an official torch checkpoint or a project `.npz`."""
+@dataclasses.dataclass(frozen=True)
+class WeightsFile:
+  """A weights file read once: its stored config and its variables for any model."""
+  path: pathlib.Path
+  config: dict | None             # a project `.npz`'s stored config; None for official files
+  variables: dict | None          # a project `.npz`: Flax variables as stored
+  state_dict: dict | None         # an official checkpoint: the PyTorch state dict
+
+  def for_model(self, template: Mapping[str, Any]) -> dict:
+    """Variables for `template`, with missing/unexpected/mismatched keys listed on error."""
+    if self.variables is not None:
+      return check_against(self.variables, template, str(self.path))
+    return from_torch_state_dict(self.state_dict, template, str(self.path))
+
+
+def open_weights(path) -> WeightsFile:
+  """Reads an official torch checkpoint or a project `.npz` (chosen by suffix)."""
   path = pathlib.Path(path)
   if path.suffix == '.npz':
-    variables, _ = load(path)
-    return check_against(variables, template, str(path))
-  return from_torch_state_dict(read_torch_state_dict(path), template, str(path))
+    variables, config = load(path)
+    return WeightsFile(path, config, variables, None)
+  return WeightsFile(path, None, None, read_torch_state_dict(path))
+
+
+def read_weights(path, template: Mapping[str, Any]) -> dict:
+  """Variables for `template` from an official torch checkpoint or a project `.npz`."""
+  return open_weights(path).for_model(template)
