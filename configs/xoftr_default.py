@@ -92,5 +92,9 @@ def get_config():
   # 40 distinct pairs of sizes -> 8 buckets, +7.6% pixels (128: 4, +17%).
   # 0: no padding, one compilation per distinct pair of sizes.
   pre.bucket = 64
+  # Weights trained on square-padded batches (the shipped ones): pad each image
+  # to a square and pass its mask, as in training (xoftr_jax/api.py); bucketing
+  # is then off.
+  pre.pad_square = False
 
   return config

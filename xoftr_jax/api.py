@@ -14,6 +14,13 @@ its valid size (`XoFTR.__call__(size0=, size1=)`, which makes the padding take
 no part), so a stream of differently sized images compiles once per pair of
 buckets instead of once per pair of sizes; the matches equal those of the
 un-padded images up to float rounding.
+
+Square padding (`config.preprocess.pad_square`, for weights trained on
+square-padded batches such as the shipped ones): each resized image is instead
+zero-padded at the bottom/right to a square and matched with its coarse mask,
+exactly as `train.py` feeds it (and as the official MegaDepth loaders do). The
+padding then takes part as in training (the input normalisation sees it), so
+this is not the same as bucketing; bucketing is off.
 """
 from __future__ import annotations
 
@@ -114,10 +121,11 @@ class Matcher:
     if bucket and bucket % config.preprocess.df:
       raise ValueError(f'preprocess.bucket={bucket} must be a multiple of preprocess.df='
                        f'{config.preprocess.df} (or 0: no bucketing)')
-    self.bucket = bucket
+    self.pad_square = bool(config.preprocess.get('pad_square', False))
+    self.bucket = 0 if self.pad_square else bucket
     self._forward = jax.jit(
-        lambda v, a, b, s0, s1, n0, n1: self.net.apply(v, a, b, scale0=s0, scale1=s1, size0=n0,
-                                                         size1=n1),
+        lambda v, a, b, s0, s1, n0, n1, m0, m1: self.net.apply(
+            v, a, b, m0, m1, scale0=s0, scale1=s1, size0=n0, size1=n1),
         compiler_options=model_lib.compiler_options())
     self._compiled = {}
 
@@ -127,7 +135,8 @@ class Matcher:
     return list(self._compiled)
 
   def _call(self, *args):
-    """The forward on (image0, image1, scale0, scale1, size0, size1); compiles once per shape."""
+    """The forward on (image0, image1, scale0, scale1, size0, size1, mask0, mask1); compiles
+    once per shape."""
     key = (args[0].shape, args[1].shape)
     if key not in self._compiled:
       self._compiled[key] = self._forward.lower(self.variables, *args).compile()
@@ -168,12 +177,17 @@ class Matcher:
     candidates that did not fit in `max_matches` slots; 0 normally)."""
     x0, s0, _ = self.prepare(image0)
     x1, s1, _ = self.prepare(image1)
-    sizes = None, None
-    if self.bucket:
+    sizes = masks = (None, None)
+    pad = lambda x, hw: np.pad(x, ((0, 0), (0, hw[0] - x.shape[1]), (0, hw[1] - x.shape[2]), (0, 0)))
+    if self.pad_square:
+      df = self.config.preprocess.df
+      masks = tuple(pad(np.ones_like(x, bool), (max(x.shape[1:3]),) * 2)[:, ::df, ::df, 0]
+                    for x in (x0, x1))
+      x0, x1 = (pad(x, (max(x.shape[1:3]),) * 2) for x in (x0, x1))
+    elif self.bucket:
       sizes = tuple(np.array([x.shape[1:3]], np.int32) for x in (x0, x1))
-      pad = lambda x, hw: np.pad(x, ((0, 0), (0, hw[0] - x.shape[1]), (0, hw[1] - x.shape[2]), (0, 0)))
       x0, x1 = (pad(x, bucket_shape(x.shape[1:3], self.bucket)) for x in (x0, x1))
-    out = self._call(jnp.asarray(x0), jnp.asarray(x1), s0, s1, *sizes)
+    out = self._call(jnp.asarray(x0), jnp.asarray(x1), s0, s1, *sizes, *masks)
     valid = np.asarray(out.valid[0])
     overflow = int(out.coarse.num_overflow[0])
     if overflow:
