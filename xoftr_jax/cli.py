@@ -52,7 +52,7 @@ def _demo(args) -> None:
   from xoftr_jax import demo
   matcher = _matcher(args)
   t0 = time.perf_counter()
-  sample = demo.run(matcher, args.image, seed=args.seed)
+  sample = demo.run(matcher, args.image, seed=demo.SEED if args.seed is None else args.seed)
   h, w = sample.image0.shape
   error = (f'{sample.corner_error:.2f} px' if np.isfinite(sample.corner_error)
            else 'no estimate (fewer than 4 matches)')
@@ -89,7 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
   d = sub.add_parser('demo', help='match a visible photo with its pseudo-thermal rendering under '
                      'a random homography and print the homography error')
   d.add_argument('--image', help="RGB photo (default: scikit-image's bundled motorcycle_left.png)")
-  d.add_argument('--seed', type=int, default=1, help='pseudo-thermal rendering and homography')
+  d.add_argument('--seed', type=int, help='pseudo-thermal rendering and homography '
+                 '(default: xoftr_jax.demo.SEED)')
   _add_model_options(d)
   d.set_defaults(func=_demo)
   return parser

@@ -3,10 +3,11 @@
 The photo is scikit-image's bundled `data/motorcycle_left.png` (the left view of
 the Middlebury "Motorcycle" stereo scene, 500 x 741; the optional `demo` extra
 installs it; read from the installed files, skimage itself is not imported) or
-any RGB image. With seed 1 (the default) the shipped weights recover the
-homography within about 6 px. That photo and seed were picked by trying six of
-scikit-image's photos with four seeds each: the shipped tiny model gets between
-1.6 and 41 px of corner error on them (docs/model_card.md). It is a demo, not a
+any RGB image. With seed 2 (the default) the shipped weights recover the
+homography within about 6 px. That photo was picked by trying six of
+scikit-image's photos with four seeds each (the seed re-picked for the current
+weights): the shipped tiny model gets between 1.7 and 55 px of corner error on
+them (docs/model_card.md). It is a demo, not a
 benchmark; the RoadScene table is. Image0 is the photo in gray;
 image1 is the photo rendered pseudo-thermal (`data.augment.pseudo_thermal`, the
 training augmentation) and warped by a random homography in the paper's ranges
@@ -25,7 +26,7 @@ from xoftr_jax.data import augment, io
 from xoftr_jax.evaluation import homography_benchmark
 
 PHOTO = 'motorcycle_left.png'
-SEED = 1
+SEED = 2
 
 
 def example_photo_path() -> pathlib.Path:
