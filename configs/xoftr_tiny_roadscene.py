@@ -25,14 +25,14 @@ def get_config():
   config = xoftr_tiny.get_config()
   training_common.add_training_fields(config, objective='matching')
   config.batch_size = 4
-  config.total_steps = 5000
+  config.total_steps = 7000
   config.log_every_steps = 25
   config.checkpoint_every_steps = 100
   optim = config.optim
   optim.canonical_lr = 1.6e-2          # true lr 1e-3 at batch 4 (official 8e-3 at 64, longer runs)
   optim.warmup_step = 150
   optim.warmup_ratio = 0.1
-  optim.milestones = (18, 21, 42)      # epochs of 104 steps: halve at steps 1872, 2184, 4368
+  optim.milestones = (18, 21, 42, 57)  # epochs of 104 steps: halve at steps 1872, 2184, 4368, 5928
 
   roadscene = f'{SHARED_DATA}/roadscene'
   train = data_presets.loader_config()

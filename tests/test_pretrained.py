@@ -8,7 +8,7 @@ import pytest
 from xoftr_jax import api, checkpoint, cli, demo, model as model_lib, pretrained
 
 # Mean corner error (px, on the 741 x 500 photo) that the shipped weights must reach on the demo
-# pair: they reach 6.0 px there (5000-step weights); random weights give no usable estimate (docs/model_card.md).
+# pair: they reach 9.1 px there (7000-step weights); random weights give no usable estimate (docs/model_card.md).
 MAX_CORNER_ERROR = 10.0
 
 
@@ -44,6 +44,31 @@ def test_corrupt_or_missing_file_is_refused(tmp_path, monkeypatch):
 def test_default_loading_uses_the_stored_config(shipped):
   assert tuple(shipped.config.model.resnet.block_dims) == (16, 28, 32)
   assert shipped.config.preprocess.resize == 320
+  # The inference settings chosen after training (docs/model_card.md), not the official 2 and 0.1.
+  assert (shipped.config.model.match_coarse.border_rm, shipped.config.model.fine.thr) == (0, 0.05)
+  assert shipped.config.preprocess.pad_square and shipped.bucket == 0
+
+
+def test_square_padding_feeds_the_model_as_training_does(shipped):
+  """`pad_square`: the API's matches equal the model on a square-padded input with masks."""
+  from xoftr_jax.data import io
+  visible, thermal, _ = demo.example_pair(demo.io.read_image(demo.example_photo_path(), color=True),
+                                          seed=0)
+  got = shipped.match(visible, thermal)
+  # Square padding and coarse masks as train.py builds them (io.pad_bottom_right), on the API's resize.
+  images, masks, scales = [], [], []
+  for gray in (visible, thermal):
+    x, scale, _ = shipped.prepare(gray)
+    size = max(x.shape[1:3])
+    assert size < max(gray.shape)                                         # resized, then padded
+    images.append(io.pad_bottom_right(x[0, ..., 0], size)[None, ..., None])
+    masks.append(io.pad_bottom_right(np.ones(x.shape[1:3], bool), size)[None, ::8, ::8])
+    scales.append(scale)
+  out = shipped.net.apply(shipped.variables, *images, *masks, *scales)
+  valid = np.asarray(out.valid[0])
+  assert valid.sum() == len(got['keypoints0']) > 100
+  np.testing.assert_allclose(got['keypoints0'], np.asarray(out.keypoints0[0])[valid], atol=1e-3)
+  np.testing.assert_allclose(got['keypoints1'], np.asarray(out.keypoints1[0])[valid], atol=1e-3)
 
 
 def test_overrides_apply_to_the_stored_config_and_the_file_is_parsed_once(shipped, monkeypatch):

@@ -24,7 +24,7 @@ class ShippedWeights:
 SHIPPED = {
     'xoftr_tiny_roadscene': ShippedWeights(
         filename='xoftr_tiny_roadscene.npz',
-        sha256='5e9e2181d1249271c94cf0242661753581a45a50e7dc1ef182f0ab5f63116bc8',
+        sha256='190543dc21c32a73183fc41b80899da6bf472a40f256c785c4ba37fbd7227ede',
         summary='tiny XoFTR (0.18 M parameters) trained from scratch on the RoadScene train split '
                 'and pseudo-thermal visible images, 320 px; docs/model_card.md'),
 }
