@@ -12,6 +12,12 @@ train pairs under their own homographies: it monitors the fit, it selects
 nothing; the last step is shipped. docs/model_card.md has the figures.
 
   python train.py --config configs/xoftr_tiny_roadscene.py --workdir runs/tiny
+  python tools/convert_weights.py runs/tiny xoftr_tiny_roadscene.npz \
+      --set preprocess.pad_square=True --set model.match_coarse.border_rm=0 \
+      --set model.fine.thr=0.05
+
+The `--set` values are inference settings chosen after training on the train
+split (square padding as in training; docs/model_card.md).
 """
 import ml_collections
 
