@@ -178,3 +178,18 @@ def test_convert_tool_stores_inference_settings(fixtures_dir, tmp_path, load_too
                    '--set', 'model.match_coarse.border=0']) == 1
   assert "'model.match_coarse.border'" in capsys.readouterr().err
   assert not (tmp_path / 'bad.npz').exists()
+
+
+def test_an_older_file_reads_settings_added_since_as_their_defaults(small, tmp_path):
+  """A stored config without a later key (`preprocess.pad_square`) loads, and can override it."""
+  import ml_collections
+  from xoftr_jax import api, config_utils
+  _, template, state = small
+  config = config_utils.load_config('xoftr_small').to_dict()
+  del config['preprocess']['pad_square']
+  out = tmp_path / 'old.npz'
+  checkpoint.save(out, checkpoint.from_torch_state_dict(state, template),
+                  ml_collections.ConfigDict(config))
+  assert 'pad_square' not in checkpoint.load(out)[1]['preprocess']
+  assert not api.Matcher.from_checkpoint(out).pad_square
+  assert api.Matcher.from_checkpoint(out, overrides={'preprocess.pad_square': True}).pad_square

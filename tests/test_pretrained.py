@@ -8,7 +8,7 @@ import pytest
 from xoftr_jax import api, checkpoint, cli, demo, model as model_lib, pretrained
 
 # Mean corner error (px, on the 741 x 500 photo) that the shipped weights must reach on the demo
-# pair: they reach 9.1 px there (7000-step weights); random weights give no usable estimate (docs/model_card.md).
+# pair: they reach 6.0 px there (7000-step weights, seed 2); random weights give no usable estimate (docs/model_card.md).
 MAX_CORNER_ERROR = 10.0
 
 

@@ -36,11 +36,7 @@ def run_config(workdir: pathlib.Path) -> ml_collections.ConfigDict:
   if not path.is_file():
     raise FileNotFoundError(f'{workdir} has no config.json: not a train.py run directory')
   config = json.loads(path.read_text())
-  # On top of today's defaults, so settings added since the run (e.g.
-  # preprocess.pad_square) exist, with their defaults, for `--set`.
-  merged = config_utils.load_config()
-  merged.update({k: config[k] for k in MODEL_KEYS if k in config})
-  return ml_collections.ConfigDict({k: merged[k] for k in MODEL_KEYS})
+  return config_utils.on_defaults({k: config[k] for k in MODEL_KEYS if k in config})
 
 
 def main(argv=None) -> int:

@@ -36,6 +36,7 @@ import ml_collections
 import numpy as np
 
 from xoftr_jax import checkpoint, config_utils, model as model_lib, pretrained
+from xoftr_jax.data import io
 
 log = logging.getLogger(__name__)
 ImageLike = Union[str, os.PathLike, np.ndarray]
@@ -160,8 +161,7 @@ class Matcher:
       config = config_utils.load_config(config)
     weights = checkpoint.open_weights(path)
     if config is None:
-      config = (ml_collections.ConfigDict(weights.config) if weights.config
-                else config_utils.load_config())
+      config = config_utils.on_defaults(weights.config or {})
     config = config_utils.apply_overrides(config, overrides)
     return cls(weights.for_model(model_lib.variable_shapes(model_lib.build(config))), config)
 
@@ -178,13 +178,15 @@ class Matcher:
     x0, s0, _ = self.prepare(image0)
     x1, s1, _ = self.prepare(image1)
     sizes = masks = (None, None)
-    pad = lambda x, hw: np.pad(x, ((0, 0), (0, hw[0] - x.shape[1]), (0, hw[1] - x.shape[2]), (0, 0)))
     if self.pad_square:
-      df = self.config.preprocess.df
-      masks = tuple(pad(np.ones_like(x, bool), (max(x.shape[1:3]),) * 2)[:, ::df, ::df, 0]
-                    for x in (x0, x1))
-      x0, x1 = (pad(x, (max(x.shape[1:3]),) * 2) for x in (x0, x1))
+      # The training data's padding (data.io, as io.prepare_gray pads) and coarse masks.
+      stride = self.config.model.resolution[0]
+      masks = tuple(io.pad_bottom_right(np.ones(x.shape[1:3], bool), max(x.shape[1:3]))
+                    [None, ::stride, ::stride] for x in (x0, x1))
+      x0, x1 = (io.pad_bottom_right(x[0, ..., 0], max(x.shape[1:3]))[None, ..., None]
+                for x in (x0, x1))
     elif self.bucket:
+      pad = lambda x, hw: np.pad(x, ((0, 0), (0, hw[0] - x.shape[1]), (0, hw[1] - x.shape[2]), (0, 0)))
       sizes = tuple(np.array([x.shape[1:3]], np.int32) for x in (x0, x1))
       x0, x1 = (pad(x, bucket_shape(x.shape[1:3], self.bucket)) for x in (x0, x1))
     out = self._call(jnp.asarray(x0), jnp.asarray(x1), s0, s1, *sizes, *masks)

@@ -37,6 +37,17 @@ def load_config(name_or_path: str = 'xoftr_default') -> ml_collections.ConfigDic
   return module.get_config()
 
 
+def on_defaults(stored: Mapping[str, Any]) -> ml_collections.ConfigDict:
+  """A stored (partial, possibly older) config on top of today's default config.
+
+  Settings added since it was written (e.g. `preprocess.pad_square`) get their
+  defaults, so they exist for overrides and read as their default.
+  """
+  config = load_config()
+  config.update(dict(stored))
+  return config
+
+
 def parse_value(text: str) -> Any:
   """A command-line value: the Python literal it spells (`64`, `0.3`, `(1, 2)`), else the text."""
   try:
