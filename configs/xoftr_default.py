@@ -80,6 +80,9 @@ def get_config():
   loss.coarse_weight = 0.5
   loss.fine_weight = 0.3
   loss.sub_weight = 1e4
+  # Not official (0 = off): focal negative loss on cells without a correspondence
+  # (xoftr_jax.losses.unmatched_loss).
+  loss.coarse_unmatched_weight = 0.0
 
   # Official test-time loading: gray, longer side resized to 640, both sides
   # floored to a multiple of `df`.

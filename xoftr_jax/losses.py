@@ -65,6 +65,36 @@ def coarse_loss(conf_matrix_0_to_1, conf_matrix_1_to_0, conf_matrix_gt, config,
           _masked_mean(loss, pos))
 
 
+def unmatched_loss(conf_matrix_0_to_1, conf_matrix_1_to_0, conf_matrix_gt, config,
+                   mask0=None, mask1=None):
+  """Focal negative loss on the best match of every cell that has no correspondence.
+
+  Not in the official recipe (its coarse loss has positives only, so a pair
+  without overlap, or a cell outside the overlap, teaches nothing and the
+  confidence of such cells means nothing). For each valid cell of image0 whose
+  ground-truth row is empty, `FL_neg(max_j conf[i, j])` with `conf = c01 * c10`
+  (the matching confidence), and the same for the columns; their mean, times
+  `coarse_weight * coarse_unmatched_weight`. Cell 0, which the official ground
+  truth never matches (its index doubles as "invalid"), is left out.
+
+  Args: as `coarse_loss`. Returns a scalar (0 when no cell qualifies).
+  """
+  loss_config = config.loss
+  conf = _clamp_conf(conf_matrix_0_to_1 * conf_matrix_1_to_0)
+  n, l, s = conf.shape
+  valid0 = jnp.ones((n, l), bool) if mask0 is None else mask0.reshape(n, -1).astype(bool)
+  valid1 = jnp.ones((n, s), bool) if mask1 is None else mask1.reshape(n, -1).astype(bool)
+  rows = valid0 & ~jnp.any(conf_matrix_gt > 0, axis=2) & (jnp.arange(l) > 0)
+  cols = valid1 & ~jnp.any(conf_matrix_gt > 0, axis=1) & (jnp.arange(s) > 0)
+  conf_rows = jnp.max(jnp.where(valid1[:, None, :], conf, 0.0), axis=2)
+  conf_cols = jnp.max(jnp.where(valid0[:, :, None], conf, 0.0), axis=1)
+  total = (jnp.sum(jnp.where(rows, _focal_neg(_clamp_conf(conf_rows), loss_config), 0.0)) +
+           jnp.sum(jnp.where(cols, _focal_neg(_clamp_conf(conf_cols), loss_config), 0.0)))
+  count = jnp.sum(rows) + jnp.sum(cols)
+  return (loss_config.coarse_weight * loss_config.coarse_unmatched_weight *
+          total / jnp.maximum(count, 1))
+
+
 def fine_loss(conf_matrix_fine, conf_matrix_f_gt, config, window_valid=None):
   """Focal loss on the fine windows `[M, WW, WW]` (positives and negatives).
 
@@ -124,9 +154,10 @@ def xoftr_loss(data, warp, config):
     warp: the supervision warp (`supervision.warp_from_batch`).
     config: full config (`config.loss`).
 
-  Returns dict: `loss` (total), `loss_c`, `loss_f`, `loss_sub` (each already
-  weighted), `sub_distance` `[F]` and `num_sub_terms` (entries below the
-  filter).
+  Returns dict: `loss` (total), `loss_c`, `loss_f`, `loss_sub`,
+  `loss_c_unmatched` (each already weighted; the last is 0 unless
+  `config.loss.coarse_unmatched_weight` > 0, see `unmatched_loss`),
+  `sub_distance` `[F]` and `num_sub_terms` (entries below the filter).
   """
   match_valid = data.get('match_valid')
   loss_c = coarse_loss(data['conf_matrix_0_to_1'], data['conf_matrix_1_to_0'],
@@ -138,8 +169,14 @@ def xoftr_loss(data, warp, config):
                                data['mkpts1_f_train'], data['m_bids'],
                                match_valid)
   loss_sub = subpixel_loss(distance, config, match_valid)
+  if config.loss.get('coarse_unmatched_weight', 0.0) > 0:
+    loss_u = unmatched_loss(data['conf_matrix_0_to_1'], data['conf_matrix_1_to_0'],
+                            data['conf_matrix_gt'], config, data.get('mask0'), data.get('mask1'))
+  else:
+    loss_u = jnp.zeros((), loss_c.dtype)
   return {
-      'loss': loss_c + loss_f + loss_sub,
+      'loss': loss_c + loss_f + loss_sub + loss_u,
+      'loss_c_unmatched': loss_u,
       'loss_c': loss_c,
       'loss_f': loss_f,
       'loss_sub': loss_sub,

@@ -87,3 +87,59 @@ def pseudo_thermal(rgb: np.ndarray, rng: np.random.Generator,
     rgb = cv2.blur(rgb, (ksize, ksize))
   z_phase, z_freq = rng.standard_normal(2)
   return cosine_transform(io.rgb_to_gray(rgb), z_phase, z_freq, params)
+
+
+@dataclasses.dataclass(frozen=True)
+class PhotometricParams:
+  """Random photometric changes of one gray image (not in the official recipe).
+
+  Each change is applied with its probability, in this order: gamma, contrast
+  and brightness, Gaussian blur, Gaussian noise. Polarity inversion (white-hot
+  <-> black-hot thermal) is drawn separately for the thermal side only
+  (`photometric(..., invert_prob=...)`).
+  """
+  gamma_prob: float = 0.5
+  gamma: tuple[float, float] = (0.6, 1.6)            # log-uniform
+  contrast_prob: float = 0.5
+  contrast: tuple[float, float] = (0.6, 1.4)
+  brightness: tuple[float, float] = (-25.0, 25.0)    # grey levels
+  blur_prob: float = 0.3
+  blur_sigma: tuple[float, float] = (0.4, 1.6)       # pixels
+  noise_prob: float = 0.3
+  noise_std: tuple[float, float] = (1.0, 8.0)        # grey levels
+
+
+def photometric(gray: np.ndarray, rng: np.random.Generator,
+                params: PhotometricParams = PhotometricParams(),
+                invert_prob: float = 0.0) -> np.ndarray:
+  """uint8 gray `[H, W]` -> uint8 gray `[H, W]` with random photometric changes."""
+  if gray.ndim != 2 or gray.dtype != np.uint8:
+    raise ValueError(f'photometric expects uint8 gray [H, W], got {gray.dtype} {gray.shape}')
+  x = gray.astype(np.float32)
+  if rng.random() < params.gamma_prob:
+    gamma = float(np.exp(rng.uniform(*np.log(params.gamma))))
+    x = 255.0 * (x / 255.0) ** gamma
+  if rng.random() < params.contrast_prob:
+    contrast, brightness = rng.uniform(*params.contrast), rng.uniform(*params.brightness)
+    x = (x - x.mean()) * contrast + x.mean() + brightness
+  if rng.random() < params.blur_prob:
+    x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(*params.blur_sigma)))
+  if rng.random() < params.noise_prob:
+    x = x + rng.normal(0.0, rng.uniform(*params.noise_std), x.shape).astype(np.float32)
+  if invert_prob and rng.random() < invert_prob:
+    x = 255.0 - x
+  return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
+def featureless_image(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+  """A uint8 `[H, W]` image with nothing to match: constant, white noise or a smooth ramp."""
+  kind = int(rng.integers(3))
+  if kind == 0:
+    return np.full(shape, rng.integers(256), np.uint8)
+  if kind == 1:
+    return rng.integers(0, 256, shape, dtype=np.uint8)
+  h, w = shape
+  angle = rng.uniform(0, 2 * np.pi)
+  ramp = np.cos(angle) * np.arange(w)[None] / max(w, 1) + np.sin(angle) * np.arange(h)[:, None] / max(h, 1)
+  ramp = (ramp - ramp.min()) / max(np.ptp(ramp), 1e-6)
+  return (ramp * rng.uniform(40, 255) + rng.uniform(0, 40)).clip(0, 255).astype(np.uint8)

@@ -47,14 +47,19 @@ class ImageFolder(sources.Source):
                resize: int | None = 640, df: int | None = 8, pad: bool = True,
                scale_range=(0.8, 1.2), perspective_range=(-0.15, 0.15),
                rotation_range_deg=(-15.0, 15.0), coarse_stride: int = 8, name: str | None = None,
-               include: str | None = None):
+               include: str | None = None, geometry: dict | None = None,
+               photometric: bool = False, thermal_invert_prob: float = 0.0,
+               negative_prob: float = 0.0):
     if augment not in (None, 'pseudo_thermal'):
       raise ValueError(f"ImageFolder augment must be None or 'pseudo_thermal', got {augment!r}")
     self.root = root
     self.name = name or os.path.basename(os.path.normpath(root))
     self.augment = augment
     self.options = sources.ImageOptions(resize, df, pad, coarse_stride)
-    self.ranges = sources.homography_ranges(scale_range, perspective_range, rotation_range_deg)
+    self.families = sources.homography_families(geometry, scale_range, perspective_range,
+                                                rotation_range_deg)
+    self.pair_augment = sources.PairAugment.from_config(photometric, thermal_invert_prob,
+                                                        negative_prob)
     self.paths = find_images(root, include)
 
   def __len__(self) -> int:
@@ -68,11 +73,21 @@ class ImageFolder(sources.Source):
     path = self.paths[self._check_index(index)]
     rgb = io.read_image(path, color=True)
     grays = [io.rgb_to_gray(rgb)] * 2
+    thermal_side = 1
     if self.augment is not None:
       thermal_side = int(rng.integers(2))
       grays[thermal_side] = augment_lib.pseudo_thermal(rgb, rng)
-    example = sources.homography_example(*grays, rng, self.ranges, self.options)
+    example = sources.homography_example(
+        *grays, rng, self.families, self.options, self.pair_augment, thermal_side,
+        unrelated=lambda: self._unrelated_image(index, rng))
     name = os.path.relpath(path, self.root)
     example.update(pair_id=sources.make_pair_id(self.name, 'single', name, name),
                    dataset_name=self.name)
     return example
+
+  def _unrelated_image(self, index: int, rng: np.random.Generator) -> np.ndarray:
+    """Another image of the folder, in gray (negatives)."""
+    if len(self.paths) == 1:
+      raise ValueError(f'{self.name}: negatives need a second image')
+    other = (index + 1 + int(rng.integers(len(self.paths) - 1))) % len(self.paths)
+    return io.read_image(self.paths[other])

@@ -74,19 +74,26 @@ class AlignedPairs(sources.Source):
                rotation_range_deg=(-15.0, 15.0), coarse_stride: int = 8, name: str | None = None,
                mim_patch_size: int = 0, mim_mask_ratio: float = 0.5,
                mim_margins: tuple[float, ...] = (0.0, 0.4, 0.0, 0.0),
-               pseudo_thermal: bool = False):
+               pseudo_thermal: bool = False, geometry: dict | None = None,
+               photometric: bool = False, thermal_invert_prob: float = 0.0,
+               negative_prob: float = 0.0):
     if len(folders) != 2:
       raise ValueError(f'folders must name two modalities, got {folders}')
     if homographies_per_pair < 1:
       raise ValueError(f'homographies_per_pair must be >= 1, got {homographies_per_pair}')
     self.name = name or os.path.basename(os.path.normpath(root))
     self.options = sources.ImageOptions(resize, df, pad, coarse_stride)
-    self.ranges = sources.homography_ranges(scale_range, perspective_range, rotation_range_deg)
+    self.families = sources.homography_families(geometry, scale_range, perspective_range,
+                                                rotation_range_deg)
+    self.pair_augment = sources.PairAugment.from_config(photometric, thermal_invert_prob,
+                                                        negative_prob)
     self.homographies_per_pair = homographies_per_pair
     self.random_swap = random_swap
     self.mim = (mim_patch_size, mim_mask_ratio, tuple(mim_margins)) if mim_patch_size else None
     if self.mim and not pad:
       raise ValueError('MIM masks need square padded images: set pad=True')
+    if self.mim and self.pair_augment.enabled:
+      raise ValueError('photometric / thermal_invert_prob / negative_prob are for matching, not MIM')
     if self.mim and pseudo_thermal:
       raise ValueError('pseudo_thermal pairs are for matching, not MIM: set one of them')
     self.pseudo_thermal = pseudo_thermal
@@ -130,8 +137,9 @@ class AlignedPairs(sources.Source):
       grays = [io.rgb_to_gray(rgb), augment_lib.pseudo_thermal(rgb, rng)]
     else:
       grays = [io.read_image(p) for p in paths]
+    thermal_side = 1
     if self.random_swap and rng.random() < 0.5:
-      paths, grays = paths[::-1], grays[::-1]
+      paths, grays, thermal_side = paths[::-1], grays[::-1], 0
     if grays[0].shape != grays[1].shape:
       raise ValueError(f'aligned pair {stem} differs in size: {paths[0]} {grays[0].shape} vs '
                        f'{paths[1]} {grays[1].shape}')
@@ -143,9 +151,18 @@ class AlignedPairs(sources.Source):
       example.update(H_0to1=np.eye(3, dtype=np.float32),
                      warp_kind=np.int32(sources.WARP_HOMOGRAPHY))
     else:
-      example = sources.homography_example(*grays, rng, self.ranges, self.options)
+      example = sources.homography_example(
+          *grays, rng, self.families, self.options, self.pair_augment, thermal_side,
+          unrelated=lambda: self._unrelated_image(pair, 1 - thermal_side, rng))
     names = [os.path.join(os.path.basename(os.path.dirname(p)), os.path.basename(p))
              for p in paths]
     example.update(pair_id=sources.make_pair_id(self.name, f'h{repeat}', *names),
                    dataset_name=self.name)
     return example
+
+  def _unrelated_image(self, pair: int, modality: int, rng: np.random.Generator) -> np.ndarray:
+    """Image `modality` (0 = folders[0]) of a random pair other than `pair` (negatives)."""
+    if len(self.pairs) == 1:
+      raise ValueError(f'{self.name}: negatives need a second pair in the split')
+    other = (pair + 1 + int(rng.integers(len(self.pairs) - 1))) % len(self.pairs)
+    return io.read_image(self.pairs[other][1 + modality])

@@ -11,12 +11,15 @@ from __future__ import annotations
 import abc
 import dataclasses
 import os
-from typing import Sequence
+from typing import Callable, Sequence
+
+import cv2
 
 import numpy as np
 import tqdm
 
 from xoftr_jax import homography
+from xoftr_jax.data import augment as augment_lib
 from xoftr_jax.data import batch
 from xoftr_jax.data import io
 
@@ -188,20 +191,109 @@ def homography_ranges(scale=(0.8, 1.2), perspective=(-0.15, 0.15),
                                      rotation_deg=tuple(rotation_deg))
 
 
+def homography_families(geometry: dict | None, scale=(0.8, 1.2), perspective=(-0.15, 0.15),
+                        rotation_deg=(-15.0, 15.0)) -> tuple[tuple[float, homography.HomographyRanges], ...]:
+  """The weighted homography families of a source config.
+
+  `geometry`: None (one family, the paper's, from the three ranges) or
+  `{name: {weight, <HomographyRanges fields>}}`, e.g.
+  `{'identity': {'weight': 1, 'scale': (1, 1), 'perspective': (0, 0), 'rotation_deg': (0, 0)}}`.
+  """
+  if not geometry:
+    return ((1.0, homography_ranges(scale, perspective, rotation_deg)),)
+  fields = {f.name for f in dataclasses.fields(homography.HomographyRanges)}
+  families = []
+  for name in sorted(geometry):
+    options = dict(geometry[name])
+    weight = options.pop('weight', None)
+    if weight is None:
+      raise ValueError(f'geometry family {name!r} has no weight')
+    unknown = sorted(set(options) - fields)
+    if unknown:
+      raise ValueError(f'geometry family {name!r}: unknown options {unknown}; '
+                       f'accepted: weight, {", ".join(sorted(fields))}')
+    options = {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in options.items()}
+    families.append((float(weight), homography.HomographyRanges(**options)))
+  return tuple(families)
+
+
+# A negative pair is encoded as a translation by this many image sizes: no
+# point of either image lands in the other, so the supervision has no positive.
+NO_OVERLAP_SHIFT = 4.0
+
+
+@dataclasses.dataclass(frozen=True)
+class PairAugment:
+  """Random changes of a homography pair beyond the official recipe (all off by default).
+
+  `photometric`: per-image changes (`augment.PhotometricParams`) before the
+  warp, independently on both sides; `thermal_invert_prob`: white-hot <->
+  black-hot on the thermal side; `negative_prob`: share of pairs whose image1
+  is replaced by an unrelated image (`unrelated_share` of them: another pair
+  of the source) or a featureless one, with no correspondence (`H_0to1` maps
+  image0 `NO_OVERLAP_SHIFT` sizes away).
+  """
+  photometric: augment_lib.PhotometricParams | None = None
+  thermal_invert_prob: float = 0.0
+  negative_prob: float = 0.0
+  unrelated_share: float = 0.6
+
+  def __post_init__(self):
+    for name in ('thermal_invert_prob', 'negative_prob', 'unrelated_share'):
+      value = getattr(self, name)
+      if not 0.0 <= value <= 1.0:
+        raise ValueError(f'{name} must be in [0, 1], got {value}')
+
+  @classmethod
+  def from_config(cls, photometric: bool = False, thermal_invert_prob: float = 0.0,
+                  negative_prob: float = 0.0) -> 'PairAugment':
+    return cls(augment_lib.PhotometricParams() if photometric else None,
+               float(thermal_invert_prob), float(negative_prob))
+
+  @property
+  def enabled(self) -> bool:
+    return bool(self.photometric or self.thermal_invert_prob or self.negative_prob)
+
+
 def homography_example(gray0: np.ndarray, gray1: np.ndarray, rng: np.random.Generator,
-                       ranges: homography.HomographyRanges, options: ImageOptions) -> dict:
+                       families, options: ImageOptions,
+                       pair_augment: PairAugment = PairAugment(), thermal_side: int = 1,
+                       unrelated: Callable[[], np.ndarray] | None = None) -> dict:
   """Warps `gray1` (aligned with `gray0`) by a random homography into image1.
 
-  `H_0to1` maps original-resolution (x, y) of image0 to original-resolution
-  (x, y) of image1. The black border that the warp leaves in image1 is not
-  masked: `mask1` marks padding only, as the model expects (bottom-right
-  rectangles), and no ground-truth correspondence lands there.
+  `families`: a `HomographyRanges` or `homography_families(...)`. `H_0to1`
+  maps original-resolution (x, y) of image0 to original-resolution (x, y) of
+  image1. The black border that the warp leaves in image1 is not masked:
+  `mask1` marks padding only, as the model expects (bottom-right rectangles),
+  and no ground-truth correspondence lands there. `pair_augment` (see there)
+  draws nothing when it is all off, so the official recipe's examples are
+  unchanged; `thermal_side` is the image (0 or 1) that polarity inversion may
+  hit; `unrelated()` returns an image of another pair for negatives.
   """
   if gray0.shape != gray1.shape:
     raise ValueError(f'aligned images differ in size: {gray0.shape} vs {gray1.shape}')
+  if isinstance(families, homography.HomographyRanges):
+    families = ((1.0, families),)
   h, w = gray1.shape
-  h_0to1 = homography.sample_homography(rng, w, h, ranges)
-  warped, _ = homography.warp_image(gray1, h_0to1, w, h)
-  example = io.pair_fields(options.prepare(gray0), options.prepare(warped))
+  negative = pair_augment.negative_prob and rng.random() < pair_augment.negative_prob
+  if pair_augment.photometric is not None:
+    grays = [augment_lib.photometric(
+        g, rng, pair_augment.photometric,
+        pair_augment.thermal_invert_prob if side == thermal_side else 0.0)
+             for side, g in enumerate((gray0, gray1))]
+    gray0, gray1 = grays
+  elif pair_augment.thermal_invert_prob and rng.random() < pair_augment.thermal_invert_prob:
+    gray0, gray1 = (255 - gray0, gray1) if thermal_side == 0 else (gray0, 255 - gray1)
+  if negative:
+    if unrelated is not None and rng.random() < pair_augment.unrelated_share:
+      image1 = cv2.resize(unrelated(), (w, h))
+    else:
+      image1 = augment_lib.featureless_image(rng, (h, w))
+    shift = NO_OVERLAP_SHIFT * max(w, h)
+    h_0to1 = np.array([[1, 0, shift], [0, 1, shift], [0, 0, 1]], np.float64)
+  else:
+    h_0to1, _ = homography.sample_mixture(rng, w, h, families)
+    image1, _ = homography.warp_image(gray1, h_0to1, w, h)
+  example = io.pair_fields(options.prepare(gray0), options.prepare(image1))
   example.update(H_0to1=h_0to1.astype(np.float32), warp_kind=np.int32(WARP_HOMOGRAPHY))
   return example

@@ -1,0 +1,178 @@
+"""Training geometry beyond the paper's family: homography families, photometric changes, negatives."""
+import dataclasses
+
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+
+from xoftr_jax import homography, losses, supervision
+from xoftr_jax.data import augment
+from xoftr_jax.data import sources
+
+W, H = 480, 320
+
+
+def test_default_family_is_the_papers_formula():
+  """Anchors at the centre reproduce T(c) R S P T(-c) and draw nothing extra."""
+  rng_a, rng_b = np.random.default_rng(3), np.random.default_rng(3)
+  params = homography.sample_params(rng_a)
+  s, t = params.scale, np.deg2rad(params.rotation_deg)
+  px, py = params.perspective
+  c = np.array([[1, 0, W / 2], [0, 1, H / 2], [0, 0, 1.0]])
+  c_inv = np.array([[1, 0, -W / 2], [0, 1, -H / 2], [0, 0, 1.0]])
+  rot = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
+  persp = np.array([[1, 0, 0], [0, 1, 0], [2 * px / W, 2 * py / H, 1]])
+  expected = c @ rot @ np.diag([s, s, 1]) @ persp @ c_inv
+  np.testing.assert_allclose(homography.compose(params, W, H), expected / expected[2, 2],
+                             rtol=1e-12)
+  # Exactly four draws: the next value of both streams agrees after skipping them.
+  rng_b.uniform(size=4)
+  assert rng_a.random() == rng_b.random()
+
+
+def test_anchors_map_a0_to_a1_with_the_drawn_scale():
+  ranges = homography.HomographyRanges(scale=(0.5, 2.0), log_scale=True, perspective=(0, 0),
+                                       rotation_deg=(-10, 10), anchor0=(0.2, 0.8),
+                                       anchor1=(0.5, 0.5))
+  rng = np.random.default_rng(0)
+  scales = []
+  for _ in range(200):
+    p = homography.sample_params(rng, ranges)
+    h = homography.compose(p, W, H)
+    a0 = np.array([[p.anchor0[0] * W, p.anchor0[1] * H]])
+    np.testing.assert_allclose(homography.apply(h, a0), [[W / 2, H / 2]], atol=1e-9)
+    step = homography.apply(h, a0 + [[1.0, 0.0]]) - homography.apply(h, a0)
+    np.testing.assert_allclose(np.linalg.norm(step), p.scale, rtol=1e-9)
+    assert 0.2 <= p.anchor0[0] <= 0.8 and 0.2 <= p.anchor0[1] <= 0.8
+    scales.append(p.scale)
+  # Log-uniform: zoom in and zoom out about equally often.
+  assert 0.35 < np.mean(np.array(scales) > 1) < 0.65
+  assert min(scales) >= 0.5 and max(scales) <= 2.0
+
+
+def test_shift_translates_the_anchor():
+  ranges = homography.HomographyRanges(scale=(1, 1), perspective=(0, 0), rotation_deg=(0, 0),
+                                       shift=(-0.3, 0.3))
+  shifts = []
+  for seed in range(50):
+    h = homography.sample_homography(np.random.default_rng(seed), W, H, ranges)
+    np.testing.assert_allclose(h[:2, :2], np.eye(2), atol=1e-12)
+    shifts.append(h[:2, 2] / [W, H])
+  shifts = np.array(shifts)
+  assert np.abs(shifts).max() <= 0.3 and np.abs(shifts).max() > 0.2
+
+
+def test_origin_perspective_fixes_the_origin_of_the_similarity():
+  """Perspective at the origin: the centre goes where the similarity sends it, divided by w."""
+  ranges = homography.HomographyRanges(perspective_at='origin')
+  p = homography.sample_params(np.random.default_rng(1), ranges)
+  h = homography.compose(p, W, H)
+  similarity = homography.compose(dataclasses.replace(p, perspective=(0.0, 0.0)), W, H)
+  px, py = p.perspective
+  pt = homography.apply(similarity, [[100.0, 50.0]])[0]
+  w = 1 + 2 * px * pt[0] / W + 2 * py * pt[1] / H
+  np.testing.assert_allclose(homography.apply(h, [[100.0, 50.0]])[0], pt / w, rtol=1e-9)
+  np.testing.assert_allclose(homography.apply(h, [[0.0, 0.0]]),
+                             homography.apply(similarity, [[0.0, 0.0]]) /
+                             (1 + 2 * px * homography.apply(similarity, [[0.0, 0.0]])[0, 0] / W +
+                              2 * py * homography.apply(similarity, [[0.0, 0.0]])[0, 1] / H),
+                             rtol=1e-9)
+
+
+def test_mixture_draws_families_by_weight_and_rejects_bad_weights():
+  identity = homography.HomographyRanges(scale=(1, 1), perspective=(0, 0), rotation_deg=(0, 0))
+  families = ((3.0, identity), (1.0, homography.HomographyRanges()))
+  rng = np.random.default_rng(0)
+  drawn = [homography.sample_mixture(rng, W, H, families) for _ in range(400)]
+  ids = np.array([i for _, i in drawn])
+  assert 0.68 < np.mean(ids == 0) < 0.82
+  for h, i in drawn[:20]:
+    if i == 0:
+      np.testing.assert_allclose(h, np.eye(3), atol=1e-12)
+  with pytest.raises(ValueError, match='weights'):
+    homography.sample_mixture(rng, W, H, ((0.0, identity),))
+  with pytest.raises(ValueError, match='perspective_at'):
+    homography.HomographyRanges(perspective_at='corner')
+  with pytest.raises(ValueError, match='scale'):
+    homography.HomographyRanges(scale=(0.0, 1.0))
+
+
+def test_geometry_config_is_parsed_and_checked():
+  families = sources.homography_families({'id': {'weight': 1, 'scale': [1, 1]},
+                                          'zoom': {'weight': 2, 'log_scale': True,
+                                                   'scale': (0.5, 2)}})
+  assert [w for w, _ in families] == [1.0, 2.0]
+  assert families[0][1].scale == (1, 1) and families[1][1].log_scale
+  assert sources.homography_families(None)[0][1] == homography.HomographyRanges()
+  with pytest.raises(ValueError, match="'id'.*unknown options \\['zoom'\\]"):
+    sources.homography_families({'id': {'weight': 1, 'zoom': 2}})
+  with pytest.raises(ValueError, match='no weight'):
+    sources.homography_families({'id': {'scale': (1, 1)}})
+
+
+def test_photometric_changes_and_thermal_inversion():
+  rng = np.random.default_rng(0)
+  gray = (np.add.outer(np.arange(64), np.arange(96)) * 2 % 256).astype(np.uint8)
+  outs = [augment.photometric(gray, np.random.default_rng(s)) for s in range(20)]
+  assert all(o.dtype == np.uint8 and o.shape == gray.shape for o in outs)
+  assert sum(not np.array_equal(o, gray) for o in outs) >= 15
+  np.testing.assert_array_equal(augment.photometric(gray, np.random.default_rng(4)),
+                                augment.photometric(gray, np.random.default_rng(4)))
+  off = augment.PhotometricParams(gamma_prob=0, contrast_prob=0, blur_prob=0, noise_prob=0)
+  np.testing.assert_array_equal(augment.photometric(gray, rng, off), gray)
+  np.testing.assert_array_equal(augment.photometric(gray, rng, off, invert_prob=1.0), 255 - gray)
+  for seed in range(6):
+    image = augment.featureless_image(np.random.default_rng(seed), (40, 50))
+    assert image.shape == (40, 50) and image.dtype == np.uint8
+
+
+def test_pair_augment_off_draws_nothing():
+  """The official recipe's examples do not change when the new options are off."""
+  gray = (np.random.default_rng(0).random((120, 160)) * 255).astype(np.uint8)
+  options = sources.ImageOptions(resize=160, df=8, pad=True)
+  a = sources.homography_example(gray, gray, np.random.default_rng(7),
+                                 homography.HomographyRanges(), options)
+  h = homography.sample_homography(np.random.default_rng(7), 160, 120)
+  np.testing.assert_allclose(a['H_0to1'], h.astype(np.float32))
+
+
+def test_negative_pairs_have_no_ground_truth(small_config):
+  gray = (np.random.default_rng(0).random((96, 128)) * 255).astype(np.uint8)
+  options = sources.ImageOptions(resize=128, df=8, pad=True)
+  negatives = sources.PairAugment(negative_prob=1.0)
+  other = np.full((50, 60), 90, np.uint8)
+  examples = [sources.homography_example(gray, gray, np.random.default_rng(s),
+                                         homography.HomographyRanges(), options, negatives,
+                                         unrelated=lambda: other) for s in range(4)]
+  batch = {k: jnp.asarray(np.stack([e[k] for e in examples]))
+           for k in ('image0', 'image1', 'mask0', 'mask1', 'scale0', 'scale1', 'H_0to1')}
+  spv = supervision.compute_supervision_coarse(batch, small_config)
+  assert int(spv['spv_num_gt']) == 0
+  positives = sources.homography_example(gray, gray, np.random.default_rng(0),
+                                         homography.HomographyRanges(), options)
+  one = {k: jnp.asarray(positives[k])[None] for k in batch}
+  assert int(supervision.compute_supervision_coarse(one, small_config)['spv_num_gt']) > 50
+  with pytest.raises(ValueError, match='negative_prob'):
+    sources.PairAugment(negative_prob=1.5)
+
+
+def test_unmatched_loss_pushes_only_cells_without_correspondence():
+  config = ml_collections.ConfigDict({'loss': {'focal_alpha': 0.25, 'focal_gamma': 2.0,
+                                               'coarse_weight': 0.5,
+                                               'coarse_unmatched_weight': 2.0}})
+  conf01 = jnp.full((1, 4, 4), 0.1).at[0, 1, 2].set(0.9).at[0, 3, 3].set(0.8)
+  conf10 = jnp.ones((1, 4, 4))
+  gt = jnp.zeros((1, 4, 4), bool).at[0, 1, 2].set(True)
+  value = float(losses.unmatched_loss(conf01, conf10, gt, config))
+  # Unmatched rows 2, 3 (row 0 is cell 0, never supervised) and columns 1, 3.
+  fl = lambda p: -0.25 * p**2 * np.log(1 - p)
+  expected = 0.5 * 2.0 * (fl(0.1) + fl(0.8) + fl(0.1) + fl(0.8)) / 4
+  np.testing.assert_allclose(value, expected, rtol=1e-5)
+  all_gt = jnp.ones((1, 4, 4), bool)
+  assert float(losses.unmatched_loss(conf01, conf10, all_gt, config)) == 0.0
+  # A padded column takes no part.
+  mask1 = jnp.array([[[True, True], [True, False]]])
+  masked = float(losses.unmatched_loss(conf01, conf10, gt, config, None, mask1))
+  expected = 0.5 * 2.0 * (fl(0.1) + fl(0.1) + fl(0.1)) / 3
+  np.testing.assert_allclose(masked, expected, rtol=1e-5)
