@@ -80,3 +80,23 @@ def test_xoftr_adapter_matches_the_api(fixtures_dir):
   assert adapter.settings()['weights'] == str(checkpoint)
   assert adapter.settings()['config']['preprocess']['resize'] == 160
   json.dumps(adapter.settings())  # Goes into results.json.
+
+
+def test_xoftr_adapter_applies_overrides(fixtures_dir):
+  pytest.importorskip('xoftr_jax.api')
+  import argparse
+  checkpoint = str(fixtures_dir / 'xoftr_small_random.ckpt')
+  parser = argparse.ArgumentParser()
+  matchers.add_arguments(parser)
+  args = parser.parse_args(['--matcher', 'xoftr', '--checkpoint', checkpoint, '--config',
+                            'xoftr_small', '--set', 'model.match_coarse.thr=0.37',
+                            '--set', 'preprocess.resize=160'])
+  adapter = matchers.from_arguments(args)  # Builds the model; nothing is compiled before a match.
+  config = adapter._matcher.config  # pylint: disable=protected-access
+  assert config.model.match_coarse.thr == 0.37 and config.preprocess.resize == 160
+  assert adapter.settings()['overrides'] == {'model.match_coarse.thr': 0.37,
+                                             'preprocess.resize': 160}
+  assert adapter.settings()['config']['model']['match_coarse']['thr'] == 0.37
+  with pytest.raises(ValueError, match='unknown config key'):
+    matchers.make_matcher('xoftr', checkpoint=checkpoint, config='xoftr_small',
+                          overrides={'model.no_such_key': 1})

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import sys
+from collections.abc import Mapping
 from typing import Any, Protocol
 
 import cv2
@@ -118,17 +119,25 @@ class OpenCVMatcher:
 class XoFTRMatcher:
   """xoftr-jax (`xoftr_jax.api.Matcher`) with official or converted weights."""
 
-  def __init__(self, checkpoint: str | None = None, config=None):
-    """`checkpoint` None: the weights that ship with the package (xoftr_jax.pretrained)."""
+  def __init__(self, checkpoint: str | None = None, config=None,
+               overrides: Mapping[str, Any] | None = None):
+    """`checkpoint` None: the weights that ship with the package (xoftr_jax.pretrained).
+
+    `overrides`: dotted config keys set on top of the stored (or given) config,
+    e.g. `{'model.match_coarse.thr': 0.3}` (`Matcher.from_checkpoint(overrides=...)`).
+    """
     from xoftr_jax import api, pretrained  # Lazy: the model stack is only needed here.
-    self._matcher = api.Matcher.from_checkpoint(checkpoint, config=config)
+    self.overrides = dict(overrides or {})
+    self._matcher = api.Matcher.from_checkpoint(checkpoint, config=config,
+                                                overrides=self.overrides)
     self.name = 'xoftr'
     self.checkpoint = (str(checkpoint) if checkpoint is not None
                        else f'{pretrained.DEFAULT} (shipped)')
 
   def settings(self) -> dict[str, Any]:
     # The effective config (the stored or default one when `config` is None).
-    return {'weights': self.checkpoint, 'config': self._matcher.config.to_dict()}
+    return {'weights': self.checkpoint, 'overrides': self.overrides,
+            'config': self._matcher.config.to_dict()}
 
   def match(self, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
     out = self._matcher.match(check_image('image0', image0),
@@ -281,11 +290,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       '(default: the shipped weights)')
   parser.add_argument('--config', help='xoftr: config name or path (default: stored/default)')
   parser.add_argument('--max_keypoints', type=int, help='detector budget (not xoftr)')
+  parser.add_argument('--set', action='append', default=[], dest='overrides',
+                      metavar='KEY=VALUE',
+                      help='xoftr: a config override at load time, e.g. '
+                           'model.match_coarse.thr=0.3 (repeatable). Choose settings on the '
+                           'train split only')
+
+
+def parse_overrides(items) -> dict[str, Any]:
+  """['model.match_coarse.thr=0.3', ...] -> {'model.match_coarse.thr': 0.3, ...}."""
+  from xoftr_jax import config_utils  # pylint: disable=import-outside-toplevel
+  return dict(config_utils.parse_override(item) for item in items)
 
 
 def from_arguments(args: argparse.Namespace) -> Matcher:
   """The matcher that `add_arguments`' options describe."""
+  overrides = parse_overrides(getattr(args, 'overrides', None) or [])
   if args.matcher == 'xoftr':
-    return make_matcher('xoftr', checkpoint=args.checkpoint, config=args.config)
+    return make_matcher('xoftr', checkpoint=args.checkpoint, config=args.config,
+                        overrides=overrides)
+  if overrides:
+    raise ValueError(f'--set (config overrides) applies to --matcher xoftr only, not '
+                     f'{args.matcher!r}')
   options = {} if args.max_keypoints is None else {'max_keypoints': args.max_keypoints}
   return make_matcher(args.matcher, **options)
