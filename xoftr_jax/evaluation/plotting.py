@@ -2,7 +2,7 @@
 
 Match pictures follow the paper's figures: green = correct match (epipolar
 error < 5e-4 for pose, reprojection error under the ground-truth homography
-< the RANSAC threshold for homography), red = wrong. OpenCV only (no
+< 3 px for homography), red = wrong. OpenCV only (no
 matplotlib), so the benchmarks need no plotting dependency.
 """
 from __future__ import annotations
@@ -53,6 +53,22 @@ def save_homography_figure(path, sample, h_gt: np.ndarray, method: str,
   text = [method, f'matches {sample.num_matches}  inliers {sample.num_inliers}  '
           f'correct {int(correct.sum())}', f'corner error {sample.corner_error:.2f} px']
   _write(path, draw_matches(sample.image0, sample.image1, kpts0, kpts1, correct, text))
+
+
+def save_case_figure(path, case, matches: Mapping[str, np.ndarray], correct: np.ndarray,
+                     inliers: np.ndarray, row: Mapping, method: str, protocol: str,
+                     thr: float) -> None:
+  """Picture of one suite case (`homography_benchmark.Case`): all matches, green = within
+  `thr` px of the ground truth, red otherwise (all red where there is no ground truth)."""
+  kpts0, kpts1 = matches['keypoints0'], matches['keypoints1']
+  text = [f'{method}  {protocol}  {case.key}',
+          f'matches {len(kpts0)}  inliers {int(np.sum(inliers))}  '
+          f'correct {int(np.sum(correct))} (< {thr:g} px)']
+  if case.h_gt is None:
+    text.append('no true correspondence: every match is wrong')
+  else:
+    text.append(f'corner error {row["corner_error"]:.2f} px')
+  _write(path, draw_matches(case.image0, case.image1, kpts0, kpts1, correct, text))
 
 
 def save_pose_figure(path, image0: np.ndarray, image1: np.ndarray,

@@ -24,13 +24,18 @@ def _encode(value):
   return value
 
 
-def write_results(run_dir: str | pathlib.Path, results: dict[str, Any]) -> pathlib.Path:
-  """Writes `results` to `run_dir/results.json` (inf -> null)."""
-  run_dir = pathlib.Path(run_dir)
-  run_dir.mkdir(parents=True, exist_ok=True)
-  path = run_dir / RESULTS_NAME
-  path.write_text(json.dumps(_encode(results), indent=1, allow_nan=False) + '\n')
+def write_json(path: str | pathlib.Path, data: Any) -> pathlib.Path:
+  """Strict JSON (inf -> null) to `path`, creating its folder."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  path.write_text(json.dumps(_encode(data), indent=1, allow_nan=False) + '\n')
   return path
+
+
+def write_results(run_dir: str | pathlib.Path, results: dict[str, Any],
+                  name: str = RESULTS_NAME) -> pathlib.Path:
+  """Writes `results` to `run_dir/name` (default results.json; inf -> null)."""
+  return write_json(pathlib.Path(run_dir) / name, results)
 
 
 def read_results(path: str | pathlib.Path, error_keys: Sequence[str]) -> dict[str, Any]:
@@ -43,9 +48,10 @@ def read_results(path: str | pathlib.Path, error_keys: Sequence[str]) -> dict[st
   return results
 
 
-def collect(out_dir: str | pathlib.Path, error_keys: Sequence[str]) -> list[dict[str, Any]]:
-  """All `*/results.json` under `out_dir`, sorted by method name."""
-  paths = sorted(pathlib.Path(out_dir).glob(f'*/{RESULTS_NAME}'))
+def collect(out_dir: str | pathlib.Path, error_keys: Sequence[str],
+            name: str = RESULTS_NAME) -> list[dict[str, Any]]:
+  """All `*/name` (default results.json) under `out_dir`, sorted by method name."""
+  paths = sorted(pathlib.Path(out_dir).glob(f'*/{name}'))
   return sorted((read_results(p, error_keys) for p in paths), key=lambda r: r['method'])
 
 
@@ -53,7 +59,8 @@ def markdown_table(rows: Sequence[dict[str, Any]],
                    columns: Sequence[tuple[str, str, str]]) -> str:
   """A markdown table: one row per dict, columns (header, key, format spec).
 
-  Keys may be dotted ('metrics.auc@3'); a missing value prints as '-'.
+  Keys may be dotted ('metrics.auc@3'); a missing value prints as '-'. A key
+  may also be a function of the row that returns the cell's text (or None).
   """
   def lookup(row, key):
     for part in key.split('.'):
@@ -67,7 +74,7 @@ def markdown_table(rows: Sequence[dict[str, Any]],
   for row in rows:
     cells = []
     for _, key, spec in columns:
-      value = lookup(row, key)
+      value = key(row) if callable(key) else lookup(row, key)
       cells.append('-' if value is None else format(value, spec))
     lines.append('| ' + ' | '.join(cells) + ' |')
   return '\n'.join(lines) + '\n'
