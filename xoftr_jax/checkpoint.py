@@ -1,38 +1,83 @@
 """Weights: the official PyTorch checkpoints (read without torch) and the project's own file format.
 
 Official `.ckpt` / `.pth` files are torch zip archives: a pickle (`data.pkl`)
-that references raw tensor storages (`data/<key>`). They are read with a
-RESTRICTED unpickler that resolves only the few globals a tensor state dict
-needs (tensor/parameter rebuild functions, storage types, OrderedDict and a
-few plain containers) and refuses everything else, so no code from the file is
-ever executed and torch is not needed.
+that references raw tensor storages (`data/<key>`). They are read without
+torch and without running code from the file, and every size is checked
+before memory is given to it (the README's "Loading untrusted weights" says
+what that promises and what it does not):
+
+* the archive: at most `max_bytes` on disk, at most `MAX_ZIP_ENTRIES` members,
+  no duplicate names, no encryption, stored or deflated members only, none
+  inflating more than `MAX_INFLATE_RATIO` times; every member is read in
+  bounded chunks up to its declared size, which must equal what the pickle
+  declares.
+* the pickle: its opcodes are scanned before it is unpickled (`_scan_pickle`):
+  only the opcodes of plain data, memo indices in order, and an estimate of
+  the memory its objects take within a quarter of `max_bytes`. The unpickler
+  resolves five globals only (the storage types, `_rebuild_tensor_v2`,
+  `OrderedDict`, `Counter`; nothing else a Lightning checkpoint needs), each
+  to an opaque object (`_Sealed`) that takes no attributes and refuses BUILD,
+  so a file cannot change any object of this process.
+* tensors: the storage argument must be a storage from `persistent_load`, whose
+  dtype and byte length match its zip member; offset and strides are
+  non-negative integers and the tensor's last element lies inside its storage.
+  Tensors are materialised only after unpickling, only those of the state
+  dict, and only when their total bytes (plus the storages they view) fit in
+  `max_bytes` (default `DEFAULT_MAX_BYTES`, 1 GiB, about 20x the official
+  11 M-parameter checkpoint).
 
 Conversion is one declarative table (`LEAF_TABLE`): a Flax variable path maps to
 a PyTorch key by joining module names with '.', turning a trailing `_<n>` of a
 Flax module name into the Sequential index `.n`, and renaming the leaf. Layouts
 follow from the shapes (Conv `[O, I, kh, kw]` -> `[kh, kw, I, O]`, Linear and 1x1
-convs used as Dense -> `[I, O]`).
+convs used as Dense -> `[I, O]`). Weights that are not real numbers, or not
+finite, are refused with their key named.
 
 The project's own format is a plain `.npz` (no pickle) of the flattened
-variables plus a JSON header with the format version and the model config.
+variables plus a JSON header with the format version and the model config. It
+is read with the same archive limits; every `.npy` header is parsed and its
+declared shape x itemsize checked against the member size and `max_bytes`
+before any array is read; dtypes are real floats or integers; the header and
+the stored config are validated against a schema (`config_utils.on_defaults`).
 """
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
+import math
+import os
 import pathlib
 import pickle
+import pickletools
 import re
+import sys
+import tempfile
 import zipfile
-from collections import Counter, OrderedDict
+from collections import OrderedDict
 from typing import Any, Mapping
 
 import ml_dtypes
 import numpy as np
 from flax import traverse_util
 
+from xoftr_jax import config_utils
+
 FORMAT_KEY = '__xoftr_jax__'
 FORMAT_VERSION = 1
+
+# Limits of the readers (see the module docstring). `max_bytes` arguments
+# override DEFAULT_MAX_BYTES per call.
+DEFAULT_MAX_BYTES = 1 << 30       # file size, and tensor + storage bytes materialised
+MAX_ZIP_ENTRIES = 1 << 16         # the official checkpoint has 253
+MAX_INFLATE_RATIO = 100           # members over _RATIO_FREE_BYTES; torch never compresses
+_RATIO_FREE_BYTES = 1 << 20
+_CHUNK = 1 << 20                  # bounded reads
+_MAX_NDIM = 16
+_MAX_NPY_HEADER = 10000           # numpy's own default
+_MAX_JSON_HEADER = 1 << 20
+_PICKLE_OBJECT_COST = 256         # bytes an opcode may make the unpickler allocate, at most
+COLLECTIONS = ('params', 'batch_stats')
 
 # (collection, Flax leaf name) -> PyTorch leaf name.
 LEAF_TABLE = {
@@ -62,109 +107,439 @@ _STORAGE_DTYPES = {
 
 
 class CheckpointError(ValueError):
-  """A checkpoint that cannot be read or does not fit the model."""
+  """A checkpoint that cannot be read, is refused, or does not fit the model."""
 
 
-class _StorageType:
-  def __init__(self, name):
-    self.dtype = np.dtype(_STORAGE_DTYPES[name])
+def _limit(max_bytes: int | None) -> int:
+  limit = DEFAULT_MAX_BYTES if max_bytes is None else max_bytes
+  if type(limit) is not int or limit <= 0:
+    raise ValueError(f'max_bytes must be a positive integer, got {max_bytes!r}')
+  return limit
+
+
+def _is_index(x) -> bool:
+  """A non-negative Python int (not a bool)."""
+  return type(x) is int and x >= 0
+
+
+# --------------------------------------------------------------------------- zip archives
+
+
+def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfile.ZipFile:
+  """The archive at `path`, its size and directory checked before zipfile parses it."""
+  if not path.is_file():
+    raise CheckpointError(f'{what} {path} does not exist or is not a file')
+  size = path.stat().st_size
+  if size > limit:
+    raise CheckpointError(f'{path}: {size:,} bytes, over the {limit:,}-byte limit (max_bytes)')
+  try:
+    with open(path, 'rb') as f:
+      # The end record zipfile itself reads: number of members and directory size.
+      end = zipfile._EndRecData(f)  # pylint: disable=protected-access
+  except OSError as e:
+    raise CheckpointError(f'{path}: cannot be read ({e})') from e
+  if end is None:
+    raise CheckpointError(f'{path} {not_zip}')
+  entries = end[zipfile._ECD_ENTRIES_TOTAL]  # pylint: disable=protected-access
+  if entries > MAX_ZIP_ENTRIES or end[zipfile._ECD_SIZE] > size:  # pylint: disable=protected-access
+    raise CheckpointError(f'{path}: zip directory of {entries:,} members; at most '
+                          f'{MAX_ZIP_ENTRIES:,} are read')
+  try:
+    zf = zipfile.ZipFile(path)
+  except Exception as e:  # BadZipFile, struct errors, ... of a broken directory
+    raise CheckpointError(f'{path}: broken zip archive ({type(e).__name__}: {e})') from e
+  names = zf.namelist()
+  if len(names) != len(set(names)):
+    seen, dup = set(), None
+    for n in names:
+      if n in seen:
+        dup = n
+        break
+      seen.add(n)
+    zf.close()
+    raise CheckpointError(f'{path}: the member {dup!r} appears twice in the archive')
+  return zf
+
+
+def _check_member(info: zipfile.ZipInfo, nbytes: int | None = None) -> None:
+  """Refuses a member before reading it: encrypted, unknown compression, inflating
+  beyond MAX_INFLATE_RATIO, or a size other than `nbytes` (what the file declares)."""
+  name = info.filename
+  if info.flag_bits & 0x1:
+    raise CheckpointError(f'member {name!r} is encrypted')
+  if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+    raise CheckpointError(f'member {name!r} uses compression method {info.compress_type} '
+                          '(only stored or deflated members are read)')
+  if info.compress_type == zipfile.ZIP_STORED and info.compress_size != info.file_size:
+    raise CheckpointError(f'member {name!r} is stored with {info.compress_size:,} bytes but '
+                          f'declares {info.file_size:,}')
+  if (info.file_size > _RATIO_FREE_BYTES
+      and info.file_size > MAX_INFLATE_RATIO * max(info.compress_size, 1)):
+    raise CheckpointError(f'member {name!r} inflates {info.compress_size:,} bytes to '
+                          f'{info.file_size:,} (more than {MAX_INFLATE_RATIO}x); refused')
+  if nbytes is not None and info.file_size != nbytes:
+    raise CheckpointError(f'member {name!r} holds {info.file_size:,} bytes but the file '
+                          f'declares {nbytes:,}')
+
+
+def _read_exact(f, nbytes: int, name: str) -> np.ndarray:
+  """`nbytes` from an open member, in bounded chunks, into `uint8 [nbytes]`; the member
+  must end there (which makes zipfile check its CRC)."""
+  buf = np.empty(nbytes, np.uint8)
+  pos = 0
+  while pos < nbytes:
+    chunk = f.read(min(_CHUNK, nbytes - pos))
+    if not chunk:
+      raise CheckpointError(f'member {name!r} is truncated ({pos:,} of {nbytes:,} bytes)')
+    buf[pos:pos + len(chunk)] = np.frombuffer(chunk, np.uint8)
+    pos += len(chunk)
+  if f.read(1):
+    raise CheckpointError(f'member {name!r} is longer than the {nbytes:,} bytes it declares')
+  return buf
+
+
+def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, nbytes: int) -> np.ndarray:
+  _check_member(info, nbytes)
+  try:
+    with zf.open(info) as f:
+      return _read_exact(f, nbytes, info.filename)
+  except CheckpointError:
+    raise
+  except Exception as e:  # BadZipFile (CRC), zlib.error, EOFError of a corrupt member
+    raise CheckpointError(f'member {info.filename!r} is corrupt ({type(e).__name__}: {e})') from e
+
+
+# --------------------------------------------------------------------------- torch checkpoints
+#
+# Everything the pickle can reach is below: `_GLOBALS` (what `find_class` resolves)
+# and the objects their calls and `persistent_load` return. All are `_Sealed`
+# (no attributes can be set, BUILD refused) except `_StateDict`, a plain ordered
+# dict whose BUILD may only carry torch's `_metadata`, which is dropped.
+
+
+class _Sealed:
+  """An object the unpickler hands to the pickle: it takes no attributes and refuses BUILD."""
+  __slots__ = ()
+
+  def __setattr__(self, name, value):
+    raise CheckpointError(f'the pickle tries to set the attribute {name!r} of {self!r}; refused')
+
+  def __delattr__(self, name):
+    raise CheckpointError(f'the pickle tries to delete the attribute {name!r} of {self!r}; refused')
+
+  def __setstate__(self, state):
+    raise CheckpointError(f'the pickle tries to BUILD (set the state of) {self!r}; refused')
+
+  def __reduce_ex__(self, protocol):
+    raise TypeError(f'{self!r} cannot be pickled')
+
+
+class _Global(_Sealed):
+  """An allowed global: an opaque callable, never the function or class itself."""
+  __slots__ = ('_name', '_fn')
+
+  def __init__(self, name: str, fn):
+    object.__setattr__(self, '_name', name)
+    object.__setattr__(self, '_fn', fn)
+
+  def __call__(self, *args):
+    return self._fn(*args)
+
+  def __repr__(self):
+    return f'<the checkpoint reader\'s {self._name}>'
+
+
+class _StorageType(_Sealed):
+  __slots__ = ('name', 'dtype')
+
+  def __init__(self, name: str):
+    object.__setattr__(self, 'name', name)
+    object.__setattr__(self, 'dtype', np.dtype(_STORAGE_DTYPES[name]))
+
+  def __repr__(self):
+    return f'<torch.{self.name}>'
+
+
+class _Storage(_Sealed):
+  """A storage of the archive, declared by `persistent_load` and checked against its member."""
+  __slots__ = ('key', 'dtype', 'numel', 'info')
+
+  def __init__(self, key: str, dtype: np.dtype, numel: int, info: zipfile.ZipInfo):
+    for name, value in (('key', key), ('dtype', dtype), ('numel', numel), ('info', info)):
+      object.__setattr__(self, name, value)
+
+  @property
+  def nbytes(self) -> int:
+    return self.numel * self.dtype.itemsize
+
+  def __repr__(self):
+    return f'<storage {self.key}>'
+
+
+class _Tensor(_Sealed):
+  """A validated tensor view (element offset/strides) of a `_Storage`, not yet read."""
+  __slots__ = ('storage', 'offset', 'shape', 'strides')
+
+  def __init__(self, storage: _Storage, offset: int, shape: tuple, strides: tuple):
+    for name, value in (('storage', storage), ('offset', offset), ('shape', shape),
+                        ('strides', strides)):
+      object.__setattr__(self, name, value)
+
+  @property
+  def nbytes(self) -> int:
+    return math.prod(self.shape) * self.storage.dtype.itemsize
+
+  def materialize(self, raw: np.ndarray) -> np.ndarray:
+    """A C-contiguous copy out of the storage's bytes `raw` (extent checked at rebuild)."""
+    dtype = self.storage.dtype
+    size = dtype.itemsize
+    view = np.ndarray(self.shape, dtype=np.uint8 if dtype == np.bool_ else dtype, buffer=raw,
+                      offset=self.offset * size, strides=tuple(s * size for s in self.strides))
+    return (view != 0) if dtype == np.bool_ else np.array(view, copy=True, order='C')
+
+  def __repr__(self):
+    return f'<tensor {self.shape} of storage {self.storage.key}>'
+
+
+class _StateDict(OrderedDict):
+  """What the pickle's `collections.OrderedDict()` builds."""
+
+  def __setstate__(self, state):
+    if type(state) not in (dict, _StateDict) or set(state) - {'_metadata'}:
+      raise CheckpointError('the pickle sets attributes other than _metadata on an '
+                            'OrderedDict; refused')
+
+
+def _ordered_dict(*args):
+  if not args:
+    return _StateDict()
+  items = args[0]
+  if (len(args) == 1 and type(items) is list
+      and all(type(i) is tuple and len(i) == 2 for i in items)):
+    return _StateDict(items)
+  raise CheckpointError('OrderedDict is called with arguments other than () or [(key, value)]')
+
+
+def _counter(*args):
+  """`collections.Counter` (a MultiStepLR's milestones): read as a plain dict."""
+  if not args:
+    return {}
+  if len(args) == 1 and type(args[0]) in (dict, _StateDict):
+    return dict(args[0])
+  raise CheckpointError('Counter is called with arguments other than () or a dict')
+
+
+def _rebuild_tensor(storage, offset, size, stride, requires_grad=False, backward_hooks=None,
+                    metadata=None, *extra):
+  """`torch._utils._rebuild_tensor_v2`: validates the view, reads nothing."""
+  if type(storage) is not _Storage:
+    raise CheckpointError(f'_rebuild_tensor_v2 is given {storage!r} instead of a storage of '
+                          'the archive')
+  if not _is_index(offset):
+    raise CheckpointError(f'tensor of {storage!r}: offset {offset!r} is not a non-negative int')
+  if (type(size) is not tuple or type(stride) is not tuple or len(size) != len(stride)
+      or len(size) > _MAX_NDIM or not all(_is_index(n) for n in size + stride)):
+    raise CheckpointError(f'tensor of {storage!r}: size {size!r} / stride {stride!r} are not '
+                          f'tuples of at most {_MAX_NDIM} non-negative ints of equal length')
+  if (type(requires_grad) is not bool or extra or type(backward_hooks) not in (dict, _StateDict)
+      or backward_hooks or metadata not in (None, {})):
+    raise CheckpointError(f'tensor of {storage!r}: unexpected arguments (requires_grad, '
+                          'backward hooks, metadata or more)')
+  if math.prod(size) == 0:
+    last = offset - 1      # no element; the offset may be the storage's end
+  else:
+    last = offset + sum((n - 1) * s for n, s in zip(size, stride))
+  if last >= storage.numel:
+    raise CheckpointError(f'tensor of {storage!r}: offset {offset}, size {size}, stride '
+                          f'{stride} reach element {last:,} of a storage of {storage.numel:,}')
+  return _Tensor(storage, offset, size, stride)
+
+
+_GLOBALS = {
+    ('torch._utils', '_rebuild_tensor_v2'): _Global('_rebuild_tensor_v2', _rebuild_tensor),
+    ('collections', 'OrderedDict'): _Global('OrderedDict', _ordered_dict),
+    ('collections', 'Counter'): _Global('Counter', _counter),
+    **{('torch', name): _StorageType(name) for name in _STORAGE_DTYPES},
+}
+
+# Opcodes of plain data, containers, memo, globals, REDUCE/BUILD and binary persistent
+# ids (protocols 2 to 4, what torch.save writes). Not: INST/OBJ/NEWOBJ(_EX),
+# EXT*, text persistent ids, protocol-5 buffers, protocol-0 text opcodes.
+_SAFE_OPCODES = frozenset({
+    'PROTO', 'FRAME', 'STOP', 'MARK', 'POP', 'POP_MARK', 'DUP',
+    'NONE', 'NEWTRUE', 'NEWFALSE', 'BININT', 'BININT1', 'BININT2', 'LONG1', 'LONG4', 'BINFLOAT',
+    'BINUNICODE', 'SHORT_BINUNICODE', 'BINUNICODE8', 'BINBYTES', 'SHORT_BINBYTES', 'BINBYTES8',
+    'EMPTY_TUPLE', 'TUPLE', 'TUPLE1', 'TUPLE2', 'TUPLE3', 'EMPTY_LIST', 'APPEND', 'APPENDS',
+    'LIST', 'EMPTY_DICT', 'DICT', 'SETITEM', 'SETITEMS',
+    'BINPUT', 'LONG_BINPUT', 'MEMOIZE', 'BINGET', 'LONG_BINGET',
+    'GLOBAL', 'STACK_GLOBAL', 'REDUCE', 'BUILD', 'BINPERSID',
+})
+
+
+def _scan_pickle(data: bytes, budget: int) -> None:
+  """Walks the opcodes without running them: refuses unknown opcodes, a truncated
+  stream, memo indices out of order (a `LONG_BINPUT 4e9` makes the unpickler
+  allocate and clear a 32 GB memo) and more objects than `budget` bytes hold."""
+  puts = cost = 0
+  try:
+    for op, arg, pos in pickletools.genops(data):
+      if op.name not in _SAFE_OPCODES:
+        raise CheckpointError(f'pickle opcode {op.name} at byte {pos} is not used by tensor '
+                              'checkpoints; refused')
+      cost += _PICKLE_OBJECT_COST + (4 * len(arg) if isinstance(arg, (str, bytes)) else 0)
+      if op.name in ('BINPUT', 'LONG_BINPUT'):
+        if arg > puts:
+          raise CheckpointError(f'pickle memo index {arg:,} at byte {pos} is out of order')
+        puts += arg == puts
+      elif op.name == 'MEMOIZE':
+        puts += 1
+      elif op.name in ('BINGET', 'LONG_BINGET') and arg >= puts:
+        raise CheckpointError(f'pickle memo index {arg:,} at byte {pos} was never stored')
+      elif op.name == 'PROTO' and arg > 4:
+        raise CheckpointError(f'pickle protocol {arg} (torch writes 2)')
+      if cost > budget:
+        raise CheckpointError(f'the pickle would build more than {budget:,} bytes of objects '
+                              '(a quarter of max_bytes)')
+  except CheckpointError:
+    raise
+  except Exception as e:  # truncated or malformed stream
+    raise CheckpointError(f'corrupt pickle ({type(e).__name__}: {e})') from e
 
 
 class _Archive:
-  """Lazily reads the raw storages of a torch zip archive."""
+  """The storages of a torch zip archive, declared by the pickle's persistent ids."""
 
-  def __init__(self, zf: zipfile.ZipFile, prefix: str):
-    self.zf, self.prefix, self.cache = zf, prefix, {}
+  def __init__(self, zf: zipfile.ZipFile, prefix: str, limit: int):
+    self.zf, self.prefix, self.limit, self.storages = zf, prefix, limit, {}
 
-  def storage(self, key: str, dtype: np.dtype) -> np.ndarray:
-    if key not in self.cache:
-      raw = self.zf.read(f'{self.prefix}data/{key}')
-      self.cache[key] = np.frombuffer(raw, dtype=dtype)
-    return self.cache[key]
-
-
-def _rebuild_tensor(storage, offset, size, stride, *unused):
-  del unused  # requires_grad, backward_hooks, metadata
-  itemsize = storage.dtype.itemsize
-  if not size:
-    return np.array(storage[offset], copy=True)
-  return np.lib.stride_tricks.as_strided(
-      storage[offset:], shape=tuple(size), strides=tuple(s * itemsize for s in stride)).copy()
-
-
-def _rebuild_parameter(data, *unused):
-  del unused
-  return data
+  def storage(self, pid) -> _Storage:
+    if not (type(pid) is tuple and len(pid) == 5 and pid[0] == 'storage'):
+      raise CheckpointError(f'unsupported persistent id {pid!r:.200}')
+    _, storage_type, key, location, numel = pid
+    if type(storage_type) is not _StorageType:
+      raise CheckpointError(f'unsupported storage type {storage_type!r:.100}')
+    if type(key) is not str or not re.fullmatch(r'\w{1,64}', key, re.ASCII):
+      raise CheckpointError(f'storage key {key!r:.100} is not a plain name')
+    if type(location) is not str or not _is_index(numel):
+      raise CheckpointError(f'storage {key}: location {location!r:.100} / size {numel!r:.100} '
+                            'are not a string and a non-negative int')
+    if key in self.storages:
+      known = self.storages[key]
+      if known.dtype != storage_type.dtype or known.numel != numel:
+        raise CheckpointError(f'storage {key} is declared twice with different types or sizes')
+      return known
+    nbytes = numel * storage_type.dtype.itemsize
+    if nbytes > self.limit:
+      raise CheckpointError(f'storage {key} declares {nbytes:,} bytes, over the '
+                            f'{self.limit:,}-byte limit (max_bytes)')
+    name = f'{self.prefix}data/{key}'
+    try:
+      info = self.zf.getinfo(name)
+    except KeyError:
+      raise CheckpointError(f'storage {key} has no member {name!r} in the archive') from None
+    _check_member(info, nbytes)
+    self.storages[key] = _Storage(key, storage_type.dtype, numel, info)
+    return self.storages[key]
 
 
 class _RestrictedUnpickler(pickle.Unpickler):
-  _ALLOWED = {
-      ('collections', 'OrderedDict'): OrderedDict,
-      ('collections', 'Counter'): Counter,
-      ('torch._utils', '_rebuild_tensor_v2'): _rebuild_tensor,
-      ('torch._utils', '_rebuild_parameter'): _rebuild_parameter,
-      ('builtins', 'set'): set,
-      ('builtins', 'frozenset'): frozenset,
-      ('builtins', 'slice'): slice,
-  }
+  """Resolves `_GLOBALS` only; persistent ids are storages of `archive`."""
 
-  def __init__(self, file, archive: _Archive, source: str):
-    super().__init__(file)
-    self.archive, self.source = archive, source
+  def __init__(self, data: bytes, archive: _Archive):
+    super().__init__(io.BytesIO(data))
+    self._archive = archive
 
   def find_class(self, module, name):
-    if module == 'torch' and name in _STORAGE_DTYPES:
-      return _StorageType(name)
-    if (module, name) in self._ALLOWED:
-      return self._ALLOWED[(module, name)]
-    raise CheckpointError(
-        f'{self.source}: refusing to unpickle the global {module}.{name}. Only tensor state '
-        'dicts are read (no code from checkpoint files is executed); save the weights '
-        'with torch.save({"state_dict": model.state_dict()}) or convert them with '
-        'tools/convert_weights.py')
+    try:
+      return _GLOBALS[(module, name)]
+    except (KeyError, TypeError):
+      raise CheckpointError(
+          f'refusing to unpickle the global {module}.{name}. Only tensor state '
+          'dicts are read (no code from checkpoint files is executed); save the weights '
+          'with torch.save({"state_dict": model.state_dict()}) or convert them with '
+          'tools/convert_weights.py') from None
 
   def persistent_load(self, pid):
-    if not (isinstance(pid, tuple) and pid and pid[0] == 'storage'):
-      raise CheckpointError(f'{self.source}: unsupported persistent id {pid!r}')
-    _, storage_type, key, _location, _numel = pid
-    if not isinstance(storage_type, _StorageType):
-      raise CheckpointError(f'{self.source}: unsupported storage type {storage_type!r}')
-    return self.archive.storage(str(key), storage_type.dtype)
+    return self._archive.storage(pid)
 
 
-def read_torch_state_dict(path) -> dict[str, np.ndarray]:
+def _state_dict_of(obj) -> dict:
+  if not isinstance(obj, dict):
+    raise CheckpointError(f'no state dict found (top-level type {type(obj).__name__})')
+  state = dict.get(obj, 'state_dict', obj)
+  if not isinstance(state, dict) or not state:
+    raise CheckpointError(f'no state dict found (state_dict is {type(state).__name__})')
+  return state
+
+
+def _read_torch(zf: zipfile.ZipFile, limit: int) -> dict[str, np.ndarray]:
+  names = zf.namelist()
+  pkl = [n for n in names if n == 'data.pkl' or n.endswith('/data.pkl')]
+  if len(pkl) != 1:
+    raise CheckpointError(f'expected one data.pkl in the archive, found {pkl[:5]}')
+  prefix = pkl[0][:-len('data.pkl')]
+  if prefix + 'byteorder' in names:
+    info = zf.getinfo(prefix + 'byteorder')
+    if info.file_size > 16 or bytes(_read_member(zf, info, info.file_size)) != b'little':
+      raise CheckpointError('the storages are not little-endian')
+  if sys.byteorder != 'little':
+    raise CheckpointError('torch checkpoints are read on little-endian machines only')
+  info = zf.getinfo(pkl[0])
+  if info.file_size > limit // 16:
+    raise CheckpointError(f'data.pkl is {info.file_size:,} bytes; at most {limit // 16:,} '
+                          '(max_bytes / 16) are read')
+  data = _read_member(zf, info, info.file_size).tobytes()
+  _scan_pickle(data, limit // 4)
+  try:
+    obj = _RestrictedUnpickler(data, _Archive(zf, prefix, limit)).load()
+  except CheckpointError:
+    raise
+  except Exception as e:  # a malformed stream the scan let through, wrong argument types
+    raise CheckpointError(f'unreadable checkpoint ({type(e).__name__}: {e})') from e
+  del data
+  tensors = {}
+  for key, value in _state_dict_of(obj).items():
+    if type(key) is not str:
+      raise CheckpointError(f'state dict key {key!r:.100} is not a string')
+    if type(value) is not _Tensor:
+      raise CheckpointError(f'state dict entry {key!r:.100} is not a tensor '
+                            f'({type(value).__name__})')
+    name = key[len(PREFIX):] if key.startswith(PREFIX) else key
+    if name in tensors:
+      raise CheckpointError(f'state dict holds {name!r} twice (with and without {PREFIX!r})')
+    tensors[name] = value
+  del obj
+  storages = {t.storage.key: t.storage for t in tensors.values()}
+  total = sum(t.nbytes for t in tensors.values()) + sum(s.nbytes for s in storages.values())
+  if total > limit:
+    raise CheckpointError(f'the state dict takes {total:,} bytes (tensors and their '
+                          f'storages), over the {limit:,}-byte limit (max_bytes)')
+  out = {}
+  for key, storage in storages.items():
+    raw = _read_member(zf, storage.info, storage.nbytes)
+    for name, t in tensors.items():
+      if t.storage is storage:
+        out[name] = t.materialize(raw)
+    del raw
+  return {name: out[name] for name in tensors}
+
+
+def read_torch_state_dict(path, max_bytes: int | None = None) -> dict[str, np.ndarray]:
   """The tensors of a torch checkpoint as numpy arrays, `matcher.` prefix stripped.
 
-  Accepts a Lightning checkpoint (`{'state_dict': ...}`) or a bare state dict.
+  Accepts a Lightning checkpoint (`{'state_dict': ...}`) or a bare state dict;
+  only the state dict's tensors are read. `max_bytes` (default
+  `DEFAULT_MAX_BYTES`) bounds the file and the bytes materialised.
   """
-  path = pathlib.Path(path)
-  if not path.is_file():
-    raise CheckpointError(f'checkpoint {path} does not exist or is not a file')
-  if not zipfile.is_zipfile(path):
-    raise CheckpointError(
-        f'{path} is not a torch zip archive (torch >= 1.6 format). Legacy torch files are '
-        'not supported; re-save it with a recent torch or convert it with tools/convert_weights.py')
-  with zipfile.ZipFile(path) as zf:
-    pkl = [n for n in zf.namelist() if n.endswith('data.pkl')]
-    if len(pkl) != 1:
-      raise CheckpointError(f'{path}: expected one data.pkl in the archive, found {pkl}')
-    prefix = pkl[0][:-len('data.pkl')]
-    with zf.open(pkl[0]) as f:
-      try:
-        obj = _RestrictedUnpickler(f, _Archive(zf, prefix), str(path)).load()
-      except CheckpointError:
-        raise
-      except Exception as e:  # corrupt pickle stream
-        raise CheckpointError(f'{path}: unreadable checkpoint ({type(e).__name__}: {e})') from e
-  state = obj.get('state_dict', obj) if isinstance(obj, Mapping) else None
-  if not isinstance(state, Mapping) or not state:
-    raise CheckpointError(f'{path}: no state dict found (top-level type {type(obj).__name__})')
-  out = {}
-  for k, v in state.items():
-    if not isinstance(v, np.ndarray):
-      raise CheckpointError(f'{path}: state dict entry {k!r} is not a tensor ({type(v).__name__})')
-    out[k[len(PREFIX):] if k.startswith(PREFIX) else k] = v
-  return out
+  path, limit = pathlib.Path(path), _limit(max_bytes)
+  zf = _open_zip(path, limit, 'checkpoint', (
+      'is not a torch zip archive (torch >= 1.6 format). Legacy torch files are not '
+      'supported; re-save it with a recent torch or convert it with tools/convert_weights.py'))
+  with zf:
+    try:
+      return _read_torch(zf, limit)
+    except CheckpointError as e:
+      raise CheckpointError(f"{path}: {e}") from e
 
 
 def torch_key(collection: str, path: tuple[str, ...]) -> str:
@@ -201,16 +576,32 @@ def to_torch_layout(value: np.ndarray, torch_shape: tuple[int, ...]) -> np.ndarr
   return value
 
 
+
 def _listing(items, limit=12) -> str:
   more = f' ... and {len(items) - limit} more' if len(items) > limit else ''
   return '; '.join(items[:limit]) + more
+
+
+def _checked(name: str, value, dtype, source: str) -> np.ndarray:
+  """`value` as `dtype`, refused with its key named unless it is real and finite."""
+  value = np.asarray(value)
+  is_float = value.dtype.kind == 'f' or value.dtype == ml_dtypes.bfloat16
+  if not (is_float or value.dtype.kind in 'iu'):
+    raise CheckpointError(f'{source}: {name} has dtype {value.dtype}; weights must be real '
+                          'floats or integers')
+  out = value.astype(dtype)
+  if (is_float and not np.all(np.isfinite(value))) or (
+      out.dtype.kind == 'f' and not np.all(np.isfinite(out))):
+    raise CheckpointError(f'{source}: {name} holds NaN or inf (non-finite weights are refused)')
+  return out
 
 
 def from_torch_state_dict(state: Mapping[str, np.ndarray], template: Mapping[str, Any],
                           source: str = 'checkpoint') -> dict:
   """Flax variables shaped like `template` (e.g. `jax.eval_shape(model.init, ...)`).
 
-  Fails with the full list of missing, unexpected and mis-shaped keys.
+  Fails with the full list of missing, unexpected and mis-shaped keys, or with
+  the key of a tensor that is not real and finite.
   """
   out, missing, mismatched, used = {}, [], [], set()
   for (collection, *path), spec in traverse_util.flatten_dict(dict(template)).items():
@@ -224,7 +615,7 @@ def from_torch_state_dict(state: Mapping[str, np.ndarray], template: Mapping[str
       mismatched.append(f'{key}: checkpoint {tuple(state[key].shape)} vs model '
                         f'{tuple(spec.shape)} (Flax layout)')
       continue
-    out[(collection, *path)] = value.astype(spec.dtype)
+    out[(collection, *path)] = (key, value, spec.dtype)
   unexpected = sorted(k for k in state if k not in used and not IGNORED_KEYS.match(k))
   problems = [f'{what} ({len(items)}): ' + _listing(items)
               for what, items in (('missing keys', missing), ('unexpected keys', unexpected),
@@ -236,34 +627,178 @@ def from_torch_state_dict(state: Mapping[str, np.ndarray], template: Mapping[str
         f'{source} does not fit this model configuration (is it another architecture or '
         'config? e.g. configs/xoftr_small.py vs configs/xoftr_default.py):\n  ' +
         '\n  '.join(problems))
-  return traverse_util.unflatten_dict(out)
+  return traverse_util.unflatten_dict(
+      {k: _checked(key, value, dtype, source) for k, (key, value, dtype) in out.items()})
+
+
+# --------------------------------------------------------------------------- own .npz format
+
+
+def _check_variable_keys(keys, source: str) -> None:
+  """Flat '/'-joined variable paths: plain names under a known collection, no path both
+  a leaf and a module (which would make one overwrite the other)."""
+  keys = set(keys)
+  for key in sorted(keys):
+    parts = key.split('/')
+    if (len(parts) < 2 or len(parts) > _MAX_NDIM or parts[0] not in COLLECTIONS
+        or not all(re.fullmatch(r'\w{1,128}', p, re.ASCII) for p in parts)):
+      raise CheckpointError(f'{source}: {key!r:.200} is not a variable path '
+                            f'({"|".join(COLLECTIONS)}/module/.../leaf)')
+    for i in range(2, len(parts)):
+      if '/'.join(parts[:i]) in keys:
+        raise CheckpointError(f'{source}: conflicting keys {"/".join(parts[:i])!r} and {key!r}')
 
 
 def save(path, variables: Mapping[str, Any], config=None) -> None:
-  """Writes variables (+ the model config as JSON) to the project's `.npz` format."""
-  flat = traverse_util.flatten_dict(dict(variables), sep='/')
-  header = {'format_version': FORMAT_VERSION,
-            'config': None if config is None else json.loads(config.to_json())}
-  arrays = {k: np.asarray(v) for k, v in flat.items()}
-  arrays[FORMAT_KEY] = np.array(json.dumps(header))
-  with open(path, 'wb') as f:
-    np.savez(f, **arrays)
+  """Writes variables (+ the inference part of the config: model, loss, preprocess) to the
+  project's `.npz` format, at exactly `path` (written whole, then renamed into place).
 
-
-def load(path) -> tuple[dict, dict | None]:
-  """Reads the project's `.npz` format -> (variables, config dict or None)."""
+  Refuses what `load` would refuse: non-finite or non-real values, a config
+  that fails validation.
+  """
   path = pathlib.Path(path)
+  flat = traverse_util.flatten_dict(dict(variables), sep='/')
+  _check_variable_keys(flat, str(path))
+  arrays = {k: _checked(k, v, np.asarray(v).dtype, 'variables') for k, v in flat.items()}
+  stored = None
+  if config is not None:
+    full = json.loads(config.to_json())
+    stored = {k: full[k] for k in config_utils.INFERENCE_KEYS if k in full}
+    config_utils.on_defaults(stored)   # ValueError naming the key: what load() would refuse
+  arrays[FORMAT_KEY] = np.array(json.dumps({'format_version': FORMAT_VERSION, 'config': stored}))
+  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
   try:
-    with np.load(path, allow_pickle=False) as z:
-      arrays = {k: z[k] for k in z.files}
-  except (OSError, ValueError) as e:
-    raise CheckpointError(f'{path}: not a readable xoftr-jax weights file ({e})') from e
-  if FORMAT_KEY not in arrays:
-    raise CheckpointError(f'{path}: npz without the {FORMAT_KEY} header; not an xoftr-jax weights file')
-  header = json.loads(str(arrays.pop(FORMAT_KEY)))
-  if header.get('format_version') != FORMAT_VERSION:
-    raise CheckpointError(f'{path}: unsupported format version {header.get("format_version")}')
-  return traverse_util.unflatten_dict(arrays, sep='/'), header.get('config')
+    with os.fdopen(fd, 'wb') as f:
+      np.savez(f, **arrays)
+    os.replace(tmp, path)
+  except BaseException:
+    os.unlink(tmp)
+    raise
+
+
+def _npy_header(f, name: str):
+  """(shape, fortran_order, dtype) of an open `.npy` member, its header bounded."""
+  version = np.lib.format.read_magic(f)
+  if version == (1, 0):
+    header = np.lib.format.read_array_header_1_0(f, max_header_size=_MAX_NPY_HEADER)
+  elif version == (2, 0):
+    header = np.lib.format.read_array_header_2_0(f, max_header_size=_MAX_NPY_HEADER)
+  else:
+    raise CheckpointError(f'member {name!r}: .npy format version {version} is not read')
+  shape, fortran, dtype = header
+  if (type(shape) is not tuple or len(shape) > _MAX_NDIM
+      or not all(_is_index(n) for n in shape)):
+    raise CheckpointError(f'member {name!r}: shape {shape!r:.100} is not a tuple of at most '
+                          f'{_MAX_NDIM} non-negative ints')
+  return shape, bool(fortran), dtype
+
+
+def _npz_members(zf: zipfile.ZipFile, limit: int) -> dict:
+  """{key: (info, shape, fortran, dtype)} from every member's header, each declared
+  size checked against the member and `limit` before any array is read."""
+  members, total = {}, 0
+  for info in zf.infolist():
+    name = info.filename
+    if not name.endswith('.npy'):
+      raise CheckpointError(f'member {name!r:.200} is not a .npy array')
+    _check_member(info)
+    try:
+      with zf.open(info) as f:
+        shape, fortran, dtype = _npy_header(f, name)
+        data_bytes = info.file_size - f.tell()
+    except CheckpointError:
+      raise
+    except Exception as e:  # bad magic or header, corrupt member
+      raise CheckpointError(f'member {name!r}: unreadable .npy header '
+                            f'({type(e).__name__}: {e})') from e
+    key = name[:-len('.npy')]
+    if key == FORMAT_KEY:
+      ok = dtype.kind == 'U' and shape == () and dtype.itemsize <= _MAX_JSON_HEADER
+    else:
+      ok = (dtype.kind in 'fiu' and dtype.names is None and dtype.subdtype is None
+            and not dtype.hasobject)
+    if not ok:
+      raise CheckpointError(f'{key!r:.200}: dtype {dtype} shape {shape} is not allowed '
+                            '(weights are real floats or integers; the header one string)')
+    nbytes = math.prod(shape) * dtype.itemsize
+    if nbytes != data_bytes:
+      raise CheckpointError(f'{key!r:.200}: shape {shape} of {dtype} declares {nbytes:,} '
+                            f'bytes but the member holds {data_bytes:,}')
+    total += nbytes
+    if total > limit:
+      raise CheckpointError(f'the arrays declare more than {limit:,} bytes (max_bytes)')
+    members[key] = (info, shape, fortran, dtype)
+  return members
+
+
+def _npz_array(zf: zipfile.ZipFile, info, shape, fortran, dtype) -> np.ndarray:
+  try:
+    with zf.open(info) as f:
+      _npy_header(f, info.filename)
+      raw = _read_exact(f, math.prod(shape) * dtype.itemsize, info.filename)
+  except CheckpointError:
+    raise
+  except Exception as e:
+    raise CheckpointError(f'member {info.filename!r} is corrupt ({type(e).__name__}: {e})') from e
+  arr = np.ndarray(shape, dtype=dtype, buffer=raw, order='F' if fortran else 'C')
+  return arr.astype(dtype.newbyteorder('='), copy=False)
+
+
+def _read_header(zf, members) -> dict | None:
+  if FORMAT_KEY not in members:
+    raise CheckpointError(f'npz without the {FORMAT_KEY} header; not an xoftr-jax weights file')
+  try:
+    text = str(_npz_array(zf, *members[FORMAT_KEY])[()])
+    header = json.loads(text)
+  except CheckpointError:
+    raise
+  except (ValueError, RecursionError) as e:
+    raise CheckpointError(f'the {FORMAT_KEY} header is not JSON ({type(e).__name__}: {e})') from e
+  if not isinstance(header, dict):
+    raise CheckpointError(f'the {FORMAT_KEY} header is a JSON {type(header).__name__}, '
+                          'not an object')
+  if set(header) != {'format_version', 'config'}:
+    raise CheckpointError(f'the {FORMAT_KEY} header has keys {sorted(header)!r:.200}; '
+                          "expected ['config', 'format_version']")
+  version = header['format_version']
+  if type(version) is not int or version != FORMAT_VERSION:
+    raise CheckpointError(f'unsupported format version {version!r:.50} (this reader: '
+                          f'{FORMAT_VERSION})')
+  config = header['config']
+  if config is not None:
+    if not isinstance(config, dict):
+      raise CheckpointError(f'the stored config is a JSON {type(config).__name__}, not an object')
+    try:
+      config_utils.on_defaults(config)
+    except ValueError as e:
+      raise CheckpointError(f'stored config: {e}') from e
+  return config
+
+
+def load(path, max_bytes: int | None = None) -> tuple[dict, dict | None]:
+  """Reads the project's `.npz` format -> (variables, stored config dict or None).
+
+  Refuses (CheckpointError naming the file and the member or key) anything
+  but real, finite arrays under known collections and a valid header; sizes
+  are checked against `max_bytes` (default `DEFAULT_MAX_BYTES`) before reading.
+  """
+  path, limit = pathlib.Path(path), _limit(max_bytes)
+  zf = _open_zip(path, limit, 'weights file', 'is not a readable xoftr-jax weights file '
+                 '(not an .npz archive)')
+  with zf:
+    try:
+      members = _npz_members(zf, limit)
+      config = _read_header(zf, members)
+      keys = [k for k in members if k != FORMAT_KEY]
+      _check_variable_keys(keys, 'weights')
+      arrays = {}
+      for key in keys:
+        arrays[key] = _npz_array(zf, *members[key])
+        if arrays[key].dtype.kind == 'f' and not np.all(np.isfinite(arrays[key])):
+          raise CheckpointError(f'{key} holds NaN or inf (non-finite weights are refused)')
+    except CheckpointError as e:
+      raise CheckpointError(f'{path}: {e}') from e
+  return traverse_util.unflatten_dict(arrays, sep='/'), config
 
 
 def check_against(variables: Mapping[str, Any], template: Mapping[str, Any], source: str) -> dict:
@@ -273,14 +808,15 @@ def check_against(variables: Mapping[str, Any], template: Mapping[str, Any], sou
   name = lambda k: '/'.join(k)
   missing = [name(k) for k in want if k not in have]
   unexpected = [name(k) for k in have if k not in want]
-  mismatched = [f'{name(k)}: file {tuple(have[k].shape)} vs model {tuple(s.shape)}'
-                for k, s in want.items() if k in have and tuple(have[k].shape) != tuple(s.shape)]
+  mismatched = [f'{name(k)}: file {tuple(np.shape(have[k]))} vs model {tuple(s.shape)}'
+                for k, s in want.items() if k in have and tuple(np.shape(have[k])) != tuple(s.shape)]
   if missing or unexpected or mismatched:
     raise CheckpointError(
         f'{source} does not fit this model configuration:\n  missing ({len(missing)}): '
         f'{_listing(missing)}\n  unexpected ({len(unexpected)}): {_listing(unexpected)}\n  '
         f'shape mismatches ({len(mismatched)}): {_listing(mismatched)}')
-  return traverse_util.unflatten_dict({k: np.asarray(v).astype(want[k].dtype) for k, v in have.items()})
+  return traverse_util.unflatten_dict(
+      {k: _checked(name(k), v, want[k].dtype, source) for k, v in have.items()})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -298,15 +834,15 @@ class WeightsFile:
     return from_torch_state_dict(self.state_dict, template, str(self.path))
 
 
-def open_weights(path) -> WeightsFile:
+def open_weights(path, max_bytes: int | None = None) -> WeightsFile:
   """Reads an official torch checkpoint or a project `.npz` (chosen by suffix)."""
   path = pathlib.Path(path)
   if path.suffix == '.npz':
-    variables, config = load(path)
+    variables, config = load(path, max_bytes)
     return WeightsFile(path, config, variables, None)
-  return WeightsFile(path, None, None, read_torch_state_dict(path))
+  return WeightsFile(path, None, None, read_torch_state_dict(path, max_bytes))
 
 
-def read_weights(path, template: Mapping[str, Any]) -> dict:
+def read_weights(path, template: Mapping[str, Any], max_bytes: int | None = None) -> dict:
   """Variables for `template` from an official torch checkpoint or a project `.npz`."""
-  return open_weights(path).for_model(template)
+  return open_weights(path, max_bytes).for_model(template)

@@ -1,12 +1,20 @@
 """Loading configs: by name or path, dotted-key overrides, and from the official
-(lower-cased yacs) config dict."""
+(lower-cased yacs) config dict; validation of every config that reaches the model.
+
+`validate` holds the bounds of the inference settings: every value a stored
+config (`on_defaults`), an override (`apply_overrides`) or a command-line flag
+can set is checked here, with an error naming the key, so that a file or a
+flag cannot ask for unbounded memory or for behaviour that is not implemented.
+"""
 from __future__ import annotations
 
 import ast
 import importlib
 import importlib.util
+import math
+import numbers
 import pathlib
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import ml_collections
 
@@ -17,6 +25,23 @@ _MODEL_NODES = ('resnet', 'coarse', 'match_coarse', 'fine')
 # Official keys that select behaviour the official code itself switches on
 # elsewhere (inference flags) or that only the official trainer reads.
 _IGNORED = {'inference', 'denser'}
+
+# The parts of a config that describe a model for inference (what a weights file stores).
+INFERENCE_KEYS = ('model', 'loss', 'preprocess')
+# Bounds that keep memory finite. MAX_SIDE: the model input's longer side
+# (`preprocess.resize`, and native sizes at resize 0); MAX_MATCHES: coarse match
+# slots per pair (32x the default; the API also clamps them to the candidates an
+# image pair can have); MAX_CHUNK: row / fine chunks.
+MAX_SIDE = 4096
+MAX_MATCHES = 65536
+MAX_CHUNK = 65536
+# Keys of the official config that this implementation refuses unless off.
+REFUSED = {
+    'model.fine.denser': "the official fine 'denser' mode is not implemented (only its "
+                         'default, False, is accepted)',
+}
+_PRECISIONS = ('default', 'high', 'highest', 'bfloat16', 'tensorfloat32', 'float32')
+_DTYPES = ('float32', 'bfloat16')
 
 
 def load_config(name_or_path: str = 'xoftr_default') -> ml_collections.ConfigDict:
@@ -31,28 +56,92 @@ def load_config(name_or_path: str = 'xoftr_default') -> ml_collections.ConfigDic
   else:
     try:
       module = importlib.import_module(f'xoftr_jax.configs.{name_or_path}')
-    except ModuleNotFoundError as e:
+    except (ModuleNotFoundError, ValueError) as e:
       raise ValueError(f'unknown config {name_or_path!r}: give a name in configs/ '
                        '(xoftr_default, xoftr_small) or a path to a .py config') from e
+  if not callable(getattr(module, 'get_config', None)):
+    raise ValueError(f'config {name_or_path!r} has no get_config()')
   return module.get_config()
 
 
+# --------------------------------------------------------------------------- typed values
+
+
+def _typed(key: str, reference: Any, value: Any) -> Any:
+  """`value` as the type of the default `reference` (ints for floats, lists for tuples),
+  or ValueError naming `key`."""
+  def fail(kind):
+    raise ValueError(f'config key {key!r} must be {kind}, got {value!r:.80}')
+
+  if reference is None:
+    return value
+  if isinstance(reference, bool):
+    if not isinstance(value, bool):
+      fail('True or False')
+    return value
+  if isinstance(reference, numbers.Integral):
+    if value is None and key == 'preprocess.resize':
+      return 0
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+      fail('an integer')
+    return int(value)
+  if isinstance(reference, numbers.Real):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+      fail('a number')
+    return float(value)
+  if isinstance(reference, str):
+    if not isinstance(value, str) or len(value) > 64:
+      fail('a short string')
+    return value
+  if isinstance(reference, (tuple, list)):
+    if not isinstance(value, (tuple, list)) or not 1 <= len(value) <= 64:
+      fail('a list of 1 to 64 values')
+    return tuple(_typed(f'{key}[{i}]', reference[0] if reference else None, v)
+                 for i, v in enumerate(value))
+  fail(type(reference).__name__)
+
+
+def _set_checked(node: ml_collections.ConfigDict, values: Mapping, prefix: str = '') -> None:
+  """Sets `values` (a nested mapping) on `node`: known keys only, typed as the defaults."""
+  for name, value in values.items():
+    key = f'{prefix}{name}'
+    if not isinstance(name, str):
+      raise ValueError(f'config key {key!r:.80} is not a string')
+    if key in REFUSED:
+      if value in (False, None):
+        continue
+      raise ValueError(f'config key {key!r}: {REFUSED[key]}')
+    if name not in node:
+      raise ValueError(f'unknown config key {key!r}')
+    current = node[name]
+    if isinstance(current, ml_collections.ConfigDict):
+      if not isinstance(value, Mapping):
+        raise ValueError(f'config key {key!r} is a group of settings, got {value!r:.80}')
+      _set_checked(current, value, key + '.')
+    else:
+      node[name] = _typed(key, current, value)
+
+
 def on_defaults(stored: Mapping[str, Any]) -> ml_collections.ConfigDict:
-  """A stored (partial, possibly older) config on top of today's default config.
+  """A stored (partial, possibly older) config on top of today's default config, validated.
 
   Settings added since it was written (e.g. `preprocess.pad_square`) get their
-  defaults, so they exist for overrides and read as their default.
+  defaults, so they exist for overrides and read as their default. Unknown
+  keys, values of the wrong type and values out of bounds (`validate`) are
+  ValueErrors naming the key.
   """
+  if not isinstance(stored, Mapping):
+    raise ValueError(f'a stored config must be a mapping, got {type(stored).__name__}')
   config = load_config()
-  config.update(dict(stored))
-  return config
+  _set_checked(config, stored)
+  return validate(config)
 
 
 def parse_value(text: str) -> Any:
   """A command-line value: the Python literal it spells (`64`, `0.3`, `(1, 2)`), else the text."""
   try:
     return ast.literal_eval(text)
-  except (ValueError, SyntaxError):
+  except (ValueError, SyntaxError, MemoryError, RecursionError):
     return text
 
 
@@ -66,12 +155,19 @@ def parse_override(item: str) -> tuple[str, Any]:
 
 def apply_overrides(config: ml_collections.ConfigDict,
                     overrides: Mapping[str, Any] | None) -> ml_collections.ConfigDict:
-  """A copy of `config` with dotted keys set, e.g. `{'model.match_coarse.thr': 0.3}`.
+  """A validated copy of `config` with dotted keys set, e.g. `{'model.match_coarse.thr': 0.3}`.
 
-  An unknown key, or a value of the wrong type, raises ValueError naming the key.
+  An unknown or refused key, a value of the wrong type or out of bounds
+  raises ValueError naming the key.
   """
   config = ml_collections.ConfigDict(config.to_dict())
   for key, value in (overrides or {}).items():
+    if not isinstance(key, str):
+      raise ValueError(f'config key {key!r:.80} is not a string')
+    if key in REFUSED:
+      if value in (False, None):
+        continue
+      raise ValueError(f'config key {key!r}: {REFUSED[key]}')
     node = config
     *parents, leaf = key.split('.')
     for depth, name in enumerate(parents):
@@ -80,10 +176,138 @@ def apply_overrides(config: ml_collections.ConfigDict,
       node = node[name]
     if not isinstance(node, ml_collections.ConfigDict) or leaf not in node:
       raise ValueError(f'unknown config key {key!r}')
+    if isinstance(node[leaf], ml_collections.ConfigDict):
+      raise ValueError(f'config key {key!r} is a group of settings; set one of its keys')
     try:
-      node[leaf] = value
+      node[leaf] = _typed(key, node[leaf], value)
     except TypeError as e:
       raise ValueError(f'config key {key!r}: {e}') from e
+  return validate(config)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _int_in(lo: int, hi: int) -> Callable[[Any], bool]:
+  return lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool) and lo <= v <= hi
+
+
+def _real_in(lo: float, hi: float, open_low: bool = False) -> Callable[[Any], bool]:
+  def ok(v):
+    if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
+      return False
+    return (lo < v if open_low else lo <= v) and v <= hi
+  return ok
+
+
+def _one_of(*allowed) -> Callable[[Any], bool]:
+  return lambda v: isinstance(v, type(allowed[0])) and v in allowed
+
+
+def _ints(n: int, lo: int, hi: int) -> Callable[[Any], bool]:
+  return lambda v: (isinstance(v, (tuple, list)) and (n is None or len(v) == n)
+                    and all(_int_in(lo, hi)(x) for x in v))
+
+
+# key -> (check, what it must be). Keys absent from a config are skipped (older files).
+_RULES = {
+    'model.resolution': (lambda v: isinstance(v, (tuple, list)) and tuple(v) == (8, 2),
+                         "(8, 2): the backbone's coarse 1/8 and fine 1/2 strides"),
+    'model.fine_window_size': (_one_of(5), "5: the official fine window (the only one tested)"),
+    'model.medium_window_size': (_one_of(3), '3: the official medium window (the only one '
+                                 'tested)'),
+    'model.matmul_precision': (_one_of(*_PRECISIONS), f'one of {_PRECISIONS}'),
+    'model.matmul_dtype': (_one_of(*_DTYPES), f'one of {_DTYPES}'),
+    'model.conv_dtype': (_one_of(*_DTYPES), f'one of {_DTYPES}'),
+    'model.fine_chunk': (_int_in(0, MAX_CHUNK), f'an integer in [0, {MAX_CHUNK}]'),
+    'model.resnet.initial_dim': (_int_in(1, 1024), 'an integer in [1, 1024]'),
+    'model.resnet.block_dims': (_ints(3, 1, 1024), '3 integers in [1, 1024]'),
+    'model.coarse.d_model': (_int_in(1, 1024), 'an integer in [1, 1024]'),
+    'model.coarse.d_ffn': (_int_in(1, 4096), 'an integer in [1, 4096]'),
+    'model.coarse.nhead': (_int_in(1, 64), 'an integer in [1, 64]'),
+    'model.coarse.layer_names': (
+        lambda v: isinstance(v, (tuple, list)) and 1 <= len(v) <= 32
+        and all(x in ('self', 'cross') for x in v), "1 to 32 of 'self' / 'cross'"),
+    'model.coarse.attention': (_one_of('linear'), "'linear' (the only one implemented)"),
+    'model.match_coarse.d_model': (_int_in(1, 1024), 'an integer in [1, 1024]'),
+    'model.match_coarse.thr': (_real_in(0, 1), 'a number in [0, 1]'),
+    'model.match_coarse.border_rm': (_int_in(0, MAX_SIDE // 8), f'an integer in [0, '
+                                     f'{MAX_SIDE // 8}]'),
+    'model.match_coarse.match_type': (_one_of('dual_softmax'), "'dual_softmax' (the only "
+                                      'one implemented)'),
+    'model.match_coarse.dsmax_temperature': (_real_in(0, 100, open_low=True),
+                                             'a number in (0, 100]'),
+    'model.match_coarse.train_coarse_percent': (_real_in(0, 1, open_low=True),
+                                                'a number in (0, 1]'),
+    'model.match_coarse.train_pad_num_gt_min': (_int_in(0, 1 << 20), 'an integer in '
+                                                '[0, 2**20]'),
+    'model.match_coarse.max_matches': (_int_in(1, MAX_MATCHES), f'an integer in [1, '
+                                       f'{MAX_MATCHES}]'),
+    'model.match_coarse.row_chunk': (_int_in(0, MAX_CHUNK), f'an integer in [0, {MAX_CHUNK}]'),
+    'model.fine.dsmax_temperature': (_real_in(0, 100, open_low=True), 'a number in (0, 100]'),
+    'model.fine.thr': (_real_in(0, 1), 'a number in [0, 1]'),
+    'model.fine.mlp_hidden_dim_coef': (_int_in(1, 16), 'an integer in [1, 16]'),
+    'model.fine.nhead_fine_level': (_int_in(1, 64), 'an integer in [1, 64]'),
+    'model.fine.nhead_medium_level': (_int_in(1, 64), 'an integer in [1, 64]'),
+    'model.pretrain_patch_size': (_int_in(8, 1024), 'an integer in [8, 1024]'),
+    'preprocess.resize': (lambda v: v is None or _int_in(0, MAX_SIDE)(v),
+                          f'an integer in [0, {MAX_SIDE}] (0: native size)'),
+    'preprocess.df': (_int_in(8, 256), 'an integer in [8, 256]'),
+    'preprocess.bucket': (_int_in(0, MAX_SIDE), f'an integer in [0, {MAX_SIDE}]'),
+    'preprocess.pad_square': (lambda v: isinstance(v, bool), 'True or False'),
+}
+_LOSS_KEYS = ('focal_alpha', 'focal_gamma', 'pos_weight', 'neg_weight', 'coarse_weight',
+              'fine_weight', 'sub_weight')
+
+
+def _get(config, key: str):
+  node = config
+  for name in key.split('.'):
+    if not isinstance(node, (Mapping, ml_collections.ConfigDict)) or name not in node:
+      return _MISSING
+    node = node[name]
+  return node
+
+
+_MISSING = object()
+
+
+def validate(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """`config` if every inference setting in it is within bounds and consistent; else
+  ValueError naming the key (see `_RULES`: thresholds in [0, 1], `max_matches` in
+  [1, MAX_MATCHES], `resize` <= MAX_SIDE, chunks >= 0, `df` a multiple of the coarse
+  stride, head counts dividing their widths, ...)."""
+  for key, (ok, what) in _RULES.items():
+    value = _get(config, key)
+    if value is not _MISSING and not ok(value):
+      raise ValueError(f'config key {key!r} must be {what}, got {value!r:.80}')
+  for name in _LOSS_KEYS:
+    value = _get(config, f'loss.{name}')
+    if value is not _MISSING and not _real_in(0, 1e9)(value):
+      raise ValueError(f'config key {"loss." + name!r} must be a number in [0, 1e9], '
+                       f'got {value!r:.80}')
+  consistent = (
+      ('model.coarse.d_model', 'model.resnet.block_dims', lambda d, b: d == b[2],
+       'must equal model.resnet.block_dims[2] (the 1/8 feature width)'),
+      ('model.match_coarse.d_model', 'model.coarse.d_model', lambda a, b: a == b,
+       'must equal model.coarse.d_model'),
+      ('model.coarse.nhead', 'model.coarse.d_model', lambda h, d: d % h == 0,
+       'must divide model.coarse.d_model'),
+      ('model.fine.nhead_fine_level', 'model.resnet.block_dims', lambda h, b: b[0] % h == 0,
+       'must divide model.resnet.block_dims[0] (the 1/2 feature width)'),
+      ('model.fine.nhead_medium_level', 'model.resnet.block_dims', lambda h, b: b[1] % h == 0,
+       'must divide model.resnet.block_dims[1] (the 1/4 feature width)'),
+      ('preprocess.df', 'model.resolution', lambda df, r: df % r[0] == 0,
+       'must be a multiple of the coarse stride model.resolution[0]'),
+      ('preprocess.bucket', 'preprocess.df', lambda b, df: b % df == 0,
+       'must be a multiple of preprocess.df (or 0: no bucketing)'),
+      ('preprocess.resize', 'preprocess.df', lambda r, df: not r or r >= 2 * df,
+       'must be 0 (native size) or at least 2 x preprocess.df'),
+  )
+  for key, other, ok, what in consistent:
+    a, b = _get(config, key), _get(config, other)
+    if a is not _MISSING and b is not _MISSING and not ok(a, b):
+      raise ValueError(f'config key {key!r} = {a!r:.40} {what} ({other} = {b!r:.40})')
   return config
 
 
