@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip('torch')
-standin = pytest.importorskip('xoftr_jax.evaluation.torchvision_standin')
+standin = pytest.importorskip('xoftr_testing.torchvision_standin')
 
 
 def _naive_deform_conv(x, offset, weight, bias, padding):

@@ -1,12 +1,12 @@
 """Stage-by-stage parity of the jitted inference path with the official model.
 
 All checks are computed once (module scope: one compile per fixture setting)
-by `xoftr_jax.reference`, the same code `tools/check_reference.py` runs; each
+by `xoftr_testing.reference`, the same code `tools/check_reference.py` runs; each
 test asserts one group of them.
 """
 import pytest
 
-from xoftr_jax import reference
+from xoftr_testing import reference
 
 
 @pytest.fixture(scope='module')

@@ -1,7 +1,7 @@
 """Parity of one training step and one MIM pretraining step with the official ones.
 
 All checks are computed once (module scope: one compile per objective) by
-`xoftr_jax.reference.training_checks`, the code `tools/check_reference.py`
+`xoftr_testing.reference.training_checks`, the code `tools/check_reference.py`
 runs; each test asserts one group. Tolerances: losses 1e-4 relative, every
 gradient max|d| <= 1e-3 max|ref| + 1e-6, global gradient norm 1e-4 relative,
 running statistics 1e-5, discrete outputs identical (see `reference`).
@@ -9,7 +9,7 @@ running statistics 1e-5, discrete outputs identical (see `reference`).
 import numpy as np
 import pytest
 
-from xoftr_jax import reference
+from xoftr_testing import reference
 
 
 @pytest.fixture(scope='module')

@@ -13,7 +13,8 @@ import argparse
 import pathlib
 import sys
 
-from xoftr_jax import reference
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))   # xoftr_testing (not installed)
+from xoftr_testing import reference  # pylint: disable=wrong-import-position
 
 
 def main(argv=None) -> int:

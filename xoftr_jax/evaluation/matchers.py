@@ -163,7 +163,7 @@ def _import_torchvision() -> str:
     # PyPI's (CUDA) torchvision raises next to the CPU torch build.
     for name in [n for n in sys.modules if n.split('.')[0] == 'torchvision']:
       del sys.modules[name]
-    from xoftr_jax.evaluation import torchvision_standin  # pylint: disable=import-outside-toplevel
+    from xoftr_testing import torchvision_standin  # pylint: disable=import-outside-toplevel
     torchvision_standin.install()
     return standin
 
