@@ -48,14 +48,14 @@ AUGMENT = dict(geometry=GEOMETRY, photometric=True, thermal_invert_prob=0.3, neg
 def get_config():
   config = xoftr_tiny_roadscene.get_config()
   config.init_from = 'runs/tiny'       # stage 1's run (its last step = the stage-1 shipped file)
-  config.total_steps = 1400
+  config.total_steps = 1300
   config.seed = 1
   config.loss.coarse_unmatched_weight = 4.0
   optim = config.optim
   optim.canonical_lr = 8e-3            # true lr 5e-4 at batch 4, half of stage 1's start
   optim.warmup_step = 100
   optim.warmup_ratio = 0.1
-  optim.milestones = (6, 9)            # epochs of 123 steps: halve at steps 738 and 1107
+  optim.milestones = (5, 8)            # epochs of 123 steps: halve at steps 615 and 984
 
   train = config.data.train
   train.seed = 67
