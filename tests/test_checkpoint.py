@@ -158,7 +158,7 @@ def test_own_format_round_trip_and_convert_tool(fixtures_dir, small, tmp_path, l
   assert cfg['model']['resnet']['initial_dim'] == 32
   for a, b in zip(jax.tree.leaves(v), jax.tree.leaves(checkpoint.read_weights(out, template))):
     np.testing.assert_array_equal(a, b)
-  assert mod.main([str(fixtures_dir / 'xoftr_small_random.ckpt'), str(tmp_path / 'x.npz')]) == 1
+  assert mod.main([str(fixtures_dir / 'xoftr_small_random.ckpt'), str(tmp_path / 'x.npz')]) == 2
   with np.load(out) as z:
     assert not any(z[k].dtype == object for k in z.files)   # no pickled objects
 
@@ -175,7 +175,7 @@ def test_convert_tool_stores_inference_settings(fixtures_dir, tmp_path, load_too
   matcher = api.Matcher.from_checkpoint(out)
   assert matcher.config.model.match_coarse.border_rm == 0
   assert mod.main([ckpt, str(tmp_path / 'bad.npz'), '--config', 'xoftr_small',
-                   '--set', 'model.match_coarse.border=0']) == 1
+                   '--set', 'model.match_coarse.border=0']) == 2
   assert "'model.match_coarse.border'" in capsys.readouterr().err
   assert not (tmp_path / 'bad.npz').exists()
 

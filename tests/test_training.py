@@ -246,7 +246,7 @@ def _check_run_export(tool, workdir, params, tmp_path):
   out = tmp_path / 'run.npz'
   assert tool.main([str(workdir), str(out), '--step', '3']) == 0
   assert tool.main([str(workdir), str(out)]) == 0
-  assert tool.main([str(workdir), str(tmp_path / 'x.npz'), '--step', '4']) == 1  # no such step
+  assert tool.main([str(workdir), str(tmp_path / 'x.npz'), '--step', '4']) == 2  # no such step
   variables, stored = checkpoint.load(out)
   assert sorted(stored) == ['loss', 'model', 'preprocess']
   for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(variables['params'])):

@@ -16,6 +16,10 @@ xoftr_jax/pretrained.py).
 settings chosen after training (e.g. the shipped weights' `border_rm`,
 docs/model_card.md); a key the config lacks, or a value of the wrong type, is
 an error naming the key.
+
+Every failure is one line `error: ...` on stderr and exit status 2
+(`--debug` shows the traceback); the output path is checked before anything is
+read, and written whole at exactly that path.
 """
 import argparse
 import json
@@ -25,58 +29,77 @@ import sys
 import jax
 import ml_collections
 
-from xoftr_jax import checkpoint, config_utils, model as model_lib, pretrained, training
+from xoftr_jax import checkpoint, cli, config_utils, model as model_lib, pretrained, training
 
 # The parts of a run's config that describe the model for inference.
-MODEL_KEYS = ('model', 'loss', 'preprocess')
+MODEL_KEYS = config_utils.INFERENCE_KEYS
 
 
 def run_config(workdir: pathlib.Path) -> ml_collections.ConfigDict:
   path = workdir / 'config.json'
   if not path.is_file():
     raise FileNotFoundError(f'{workdir} has no config.json: not a train.py run directory')
-  config = json.loads(path.read_text())
-  return config_utils.on_defaults({k: config[k] for k in MODEL_KEYS if k in config})
+  if path.stat().st_size > 1 << 20:
+    raise ValueError(f'{path}: over 1 MiB, not a train.py config')
+  try:
+    config = json.loads(path.read_text())
+  except (ValueError, RecursionError) as e:
+    raise ValueError(f'{path}: not JSON ({e})') from e
+  if not isinstance(config, dict):
+    raise ValueError(f'{path}: not a JSON object')
+  try:
+    return config_utils.on_defaults({k: config[k] for k in MODEL_KEYS if k in config})
+  except ValueError as e:
+    raise ValueError(f'{path}: {e}') from e
+
+
+def _convert(args) -> None:
+  source = pathlib.Path(args.input)
+  if not source.exists():
+    raise cli.UsageError(f'{source}: does not exist')
+  cli.check_output('output', args.output, [source])
+  overrides = dict(config_utils.parse_override(item) for item in args.set)
+  if source.is_dir():
+    if args.config:
+      raise cli.UsageError('a run directory brings its own config; drop --config')
+    config = config_utils.apply_overrides(run_config(source), overrides)
+    raw, step = training.read_run_variables(source, args.step)
+    template = model_lib.variable_shapes(model_lib.build(config))
+    variables = checkpoint.check_against(raw, template, f'{source} step {step}')
+    print(f'{source}: step {step}')
+  else:
+    if args.step is not None:
+      raise cli.UsageError('--step is for run directories')
+    config = config_utils.apply_overrides(
+        config_utils.load_config(args.config or 'xoftr_default'), overrides)
+    variables = checkpoint.read_weights(source, model_lib.variable_shapes(model_lib.build(config)))
+  checkpoint.save(args.output, variables, config)
+  n = sum(v.size for v in jax.tree.leaves(variables))
+  print(f'wrote {args.output}: {n:,} values, SHA-256 {pretrained.sha256(args.output)}')
 
 
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  argv = sys.argv[1:] if argv is None else list(argv)
+  parser = cli.ArgumentParser(description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument('input', help='official .ckpt (torch zip format) or a train.py run directory')
   parser.add_argument('output', help='output .npz')
   parser.add_argument('--config', help='official .ckpt: config name in configs/ or path '
                       '(default xoftr_default); a run brings its own')
-  parser.add_argument('--step', type=int, help='run directory: this checkpoint step (default: latest)')
+  parser.add_argument('--step', type=cli.int_flag(0, 2 ** 62),
+                      help='run directory: this checkpoint step (default: latest)')
   parser.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                       help='store this config value with the weights (repeatable), '
                       'e.g. model.match_coarse.border_rm=0')
-  args = parser.parse_args(argv)
-  if not args.output.endswith('.npz'):
-    parser.error('the output file must end in .npz')
-  source = pathlib.Path(args.input)
+  parser.add_argument('--debug', action='store_true', help='show the traceback of an error')
   try:
-    overrides = dict(config_utils.parse_override(item) for item in args.set)
-  except ValueError as e:
-    parser.error(str(e))
-  try:
-    if source.is_dir():
-      if args.config:
-        parser.error('a run directory brings its own config; drop --config')
-      config = config_utils.apply_overrides(run_config(source), overrides)
-      raw, step = training.read_run_variables(source, args.step)
-      template = model_lib.variable_shapes(model_lib.build(config))
-      variables = checkpoint.check_against(raw, template, f'{source} step {step}')
-      print(f'{source}: step {step}')
-    else:
-      config = config_utils.apply_overrides(
-          config_utils.load_config(args.config or 'xoftr_default'), overrides)
-      variables = checkpoint.read_weights(source, model_lib.variable_shapes(model_lib.build(config)))
-  except (checkpoint.CheckpointError, FileNotFoundError, ValueError) as e:
-    print(f'error: {e}', file=sys.stderr)
-    return 1
-  checkpoint.save(args.output, variables, config)
-  n = sum(v.size for v in jax.tree.leaves(variables))
-  print(f'wrote {args.output}: {n:,} values, SHA-256 {pretrained.sha256(args.output)}')
-  return 0
+    args = parser.parse_args(argv)
+    if not args.output.endswith('.npz'):
+      raise cli.UsageError(f'output {args.output}: the output file must end in .npz')
+  except cli.UsageError as e:
+    print(cli.one_line(e), file=sys.stderr)
+    return 2
+  return cli.run(_convert, args, args.debug)
 
 
 if __name__ == '__main__':
