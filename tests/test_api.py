@@ -77,10 +77,68 @@ def test_model_rejects_bad_shapes(small_matcher):
     net.apply(v, good, good, jnp.ones((1, 4, 4), bool), jnp.ones((1, 8, 8), bool))
 
 
-def test_constant_image_gives_finite_output(small_matcher):
-  out = small_matcher.match(np.full((80, 96), 0.5, np.float32), textured(80, 96))
-  for key in ('keypoints0', 'keypoints1', 'confidence'):
-    assert np.all(np.isfinite(out[key]))
+@pytest.mark.parametrize('image, why', [
+    (np.full((80, 96), 0.5, np.float32), 'constant or textureless'),
+    (np.full((80, 96), 0.5, np.float32) + textured(80, 96) / 255 * 0.02, 'constant or textureless'),
+    (np.tile(np.linspace(0, 1, 96, dtype=np.float32), (80, 1)), 'constant or textureless'),  # a ramp
+    (textured(8, 10), r'upsampled 9\.6x'),
+])
+def test_degenerate_images_give_a_warning_and_no_matches(small_matcher, image, why):
+  """The per-image normalisation would turn these into confident matches: none are fabricated."""
+  compiled = small_matcher.compiled_shapes
+  with pytest.warns(api.DegenerateImageWarning, match=why):
+    out = small_matcher.match(textured(80, 96), image)
+  assert out['keypoints0'].shape == (0, 2) and out['keypoints1'].shape == (0, 2)
+  assert out['confidence'].shape == (0,) and out['num_overflow'] == 0
+  assert small_matcher.compiled_shapes == compiled      # the model did not run
+
+
+def test_real_images_are_not_degenerate(data_dir):
+  """Every RoadScene / METU image of ../shared/data at 320 px passes the texture checks."""
+  paths = sorted(data_dir.rglob('*.jpg'))[::8] + sorted(data_dir.rglob('*.png'))[::8]
+  assert paths
+  for path in paths:
+    gray = api.load_image(path)
+    resized, _ = api.resize_for_model(gray, 320, 8)
+    assert api.degenerate(gray, resized) is None, path
+
+
+def test_slots_are_clamped_to_the_candidates(small_matcher):
+  """At most one candidate per row and per column of the coarse similarity: L + S."""
+  assert small_matcher.slots((72, 96), (72, 96)) == 64          # max_matches
+  config = config_utils.apply_overrides(small_matcher.config,
+                                        {'model.match_coarse.max_matches': 65536})
+  big = api.Matcher(small_matcher.variables, config)
+  assert big.slots((72, 96), (64, 64)) == 9 * 12 + 8 * 8
+
+
+def test_dense_paths_that_would_not_fit_are_refused(small_matcher):
+  dense = config_utils.apply_overrides(small_matcher.config, {'model.match_coarse.row_chunk': 0})
+  with pytest.raises(ValueError, match='model.match_coarse.row_chunk=0'):
+    api.Matcher(small_matcher.variables, dense).check_memory((4096, 4096), (4096, 4096), 64)
+  api.Matcher(small_matcher.variables, dense).check_memory((640, 480), (640, 480), 64)
+  wide = config_utils.apply_overrides(small_matcher.config, {
+      'model.fine_chunk': 0, 'model.match_coarse.max_matches': 65536})
+  with pytest.raises(ValueError, match='model.fine_chunk=0'):
+    api.Matcher(small_matcher.variables, wide).check_memory((4096, 4096), (4096, 4096), 65536)
+
+
+def test_bad_configs_and_sizes_are_named(small_matcher):
+  config = config_utils.load_config('xoftr_small')
+  config.model.match_coarse.thr = float('nan')
+  with pytest.raises(ValueError, match="'model.match_coarse.thr'"):
+    api.Matcher(small_matcher.variables, config)
+  with pytest.raises(ValueError, match='over 4096 pixels'):
+    api.resize_for_model(np.zeros((4104, 64), np.float32), 0, 8)
+  with pytest.raises(ValueError, match='empty'):
+    api.load_image(np.zeros((0, 5), np.uint8))
+  with pytest.raises(ValueError, match="'preprocess.resize'"):
+    api.Matcher.from_checkpoint(overrides={'preprocess.resize': 12000})
+
+
+def test_inside_is_the_pixel_area():
+  kp = np.array([[-0.5, 0], [-0.6, 0], [9.5, 4.5], [9.6, 0], [0, 4.6], [3, 3]], np.float32)
+  np.testing.assert_array_equal(api.inside(kp, (5, 10)), [True, False, True, False, False, True])
 
 
 def test_keypoints_are_in_original_pixels(small_matcher):
@@ -91,7 +149,8 @@ def test_keypoints_are_in_original_pixels(small_matcher):
   assert len(res['confidence']) > 0
   for kp in (res['keypoints0'], res['keypoints1']):
     assert kp.dtype == np.float32 and kp.shape[1] == 2
-    assert kp[:, 0].max() < 200 and kp[:, 1].max() < 150 and kp.min() > -2
+    # Inside the image's pixel area: matches with a keypoint outside are dropped.
+    assert kp[:, 0].max() <= 199.5 and kp[:, 1].max() <= 149.5 and kp.min() >= -0.5
   # The model saw 96x72 (x 200/96 in x, 150/72 in y): coordinates reach beyond the model's size.
   assert res['keypoints0'][:, 0].max() > 96
 
@@ -117,12 +176,12 @@ def test_cli_reproduces_the_fixture_matches_at_native_size(fixtures_dir, tmp_pat
     paths.append(str(tmp_path / f'im{n}.png'))
     cv2.imwrite(paths[-1], ref[f'image{n}_u8'])
   h, w = ref['image0_u8'].shape
-  out, plot = tmp_path / 'm.npz', tmp_path / 'm.png'
+  out, plot = tmp_path / 'm', tmp_path / 'm.png'    # --output writes exactly its path
   code = cli.main(['match', *paths, '--weights', str(fixtures_dir / 'xoftr_random.ckpt'),
                    '--resize', '0', '--coarse-threshold', str(float(ref['cfg_coarse_thr'])),
                    '--fine-threshold', str(float(ref['cfg_fine_thr'])),
                    '--max-matches', str(2 * h * w // 64), '--output', str(out), '--plot', str(plot)])
-  assert code == 0
+  assert code == 0 and out.is_file() and not (tmp_path / 'm.npz').exists()
   with np.load(out) as m:
     np.testing.assert_allclose(m['keypoints0'], ref['mkpts0_f'], atol=1e-3)
     np.testing.assert_allclose(m['keypoints1'], ref['mkpts1_f'], atol=1e-3)

@@ -54,3 +54,56 @@ def test_bad_overrides_name_the_key(overrides, message):
     config_utils.apply_overrides(config_utils.load_config('xoftr_tiny'), overrides)
   with pytest.raises(ValueError, match='key=value'):
     config_utils.parse_override('preprocess.resize')
+
+
+def test_every_shipped_config_validates():
+  for name in ('xoftr_default', 'xoftr_small', 'xoftr_tiny', 'xoftr_tiny_roadscene', 'cpu_smoke'):
+    config = config_utils.load_config(name)
+    assert config_utils.validate(config) is config
+
+
+@pytest.mark.parametrize('overrides, message', [
+    ({'model.match_coarse.thr': 1.5}, "'model.match_coarse.thr' must be a number in \\[0, 1\\]"),
+    ({'model.match_coarse.thr': float('nan')}, "'model.match_coarse.thr'"),
+    ({'model.fine.thr': -0.01}, "'model.fine.thr'"),
+    ({'model.match_coarse.max_matches': 0}, "'model.match_coarse.max_matches'"),
+    ({'model.match_coarse.max_matches': 10 ** 6}, "'model.match_coarse.max_matches'"),
+    ({'model.match_coarse.max_matches': 2.5}, "'model.match_coarse.max_matches' must be an integer"),
+    ({'model.match_coarse.max_matches': True}, "'model.match_coarse.max_matches' must be an integer"),
+    ({'preprocess.resize': 100000}, "'preprocess.resize'"),
+    ({'preprocess.resize': 8}, "'preprocess.resize' = 8 must be 0"),
+    ({'preprocess.df': 0}, "'preprocess.df'"),
+    ({'preprocess.bucket': 12}, "'preprocess.bucket' = 12 must be a multiple"),
+    ({'model.fine_chunk': -1}, "'model.fine_chunk'"),
+    ({'model.match_coarse.row_chunk': -1}, "'model.match_coarse.row_chunk'"),
+    ({'model.match_coarse.match_type': 'sinkhorn'}, "'model.match_coarse.match_type'"),
+    ({'model.coarse.attention': 'full'}, "'model.coarse.attention'"),
+    ({'model.fine.denser': True}, "'model.fine.denser': the official fine 'denser' mode"),
+    ({'model.resolution': (8, 4)}, "'model.resolution'"),
+    ({'model.match_coarse.dsmax_temperature': 0}, "'model.match_coarse.dsmax_temperature'"),
+    ({'model.coarse.nhead': 5}, "'model.coarse.nhead' = 5 must divide"),
+    ({'model.match_coarse': 1}, "'model.match_coarse' is a group"),
+    ({'loss.sub_weight': float('inf')}, "'loss.sub_weight'"),
+])
+def test_overrides_out_of_bounds_name_the_key(overrides, message):
+  with pytest.raises(ValueError, match=message):
+    config_utils.apply_overrides(config_utils.load_config('xoftr_tiny'), overrides)
+
+
+def test_refused_key_off_is_accepted_and_ints_become_floats():
+  config = config_utils.apply_overrides(config_utils.load_config('xoftr_tiny'), {
+      'model.fine.denser': False, 'model.match_coarse.thr': 0, 'preprocess.resize': 4096})
+  assert 'denser' not in config.model.fine and config.model.match_coarse.thr == 0.0
+  assert isinstance(config.model.match_coarse.thr, float) and config.preprocess.resize == 4096
+
+
+def test_stored_configs_are_checked_key_by_key():
+  config = config_utils.on_defaults({'model': {'resolution': [8, 2], 'match_coarse': {'thr': 0}},
+                                     'preprocess': {'resize': None}})
+  assert config.model.resolution == (8, 2) and config.preprocess.resize == 0
+  for stored, message in (({'model': {'fine': {'thr': '0.1'}}}, "'model.fine.thr' must be a number"),
+                          ({'optimizer': {}}, "unknown config key 'optimizer'"),
+                          ({'model': []}, "'model' is a group"),
+                          ([('model', {})], 'must be a mapping')):
+    with pytest.raises(ValueError, match=message):
+      config_utils.on_defaults(stored)

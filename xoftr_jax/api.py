@@ -21,12 +21,32 @@ zero-padded at the bottom/right to a square and matched with its coarse mask,
 exactly as `train.py` feeds it (and as the official MegaDepth loaders do). The
 padding then takes part as in training (the input normalisation sees it), so
 this is not the same as bucketing; bucketing is off.
+
+What `match` returns beyond the raw model output (`XoFTR.__call__`, which keeps
+official parity untouched):
+
+* match slots are clamped to the candidates an image pair can have (at most
+  one per row and one per column of the coarse similarity, L + S), so a large
+  `max_matches` costs nothing on small images;
+* matches with a keypoint outside its image (x outside [-0.5, w - 0.5] or y
+  outside [-0.5, h - 0.5], pixel centres at integers; they come from padding
+  and border windows) are dropped;
+* a constant or textureless image (the model input's standard deviation below
+  `MIN_STD`, or its detail, the deviation from a Gaussian blur of sigma 2, below
+  `MIN_DETAIL`, measured 6 px away from the border), or one upsampled more than `MAX_UPSAMPLE` times beyond its
+  native size, gives a `DegenerateImageWarning` and no matches: the model's
+  per-image normalisation would otherwise turn noise into confident matches;
+* a configuration whose dense paths (`row_chunk=0`, `fine_chunk=0`) would need
+  more than `MAX_WORKING_BYTES` for the image sizes at hand is refused before
+  compiling, naming the key.
 """
 from __future__ import annotations
 
 import logging
+import math
 import os
 import pathlib
+import warnings
 from typing import Any, Mapping, Union
 
 import cv2
@@ -40,6 +60,21 @@ from xoftr_jax.data import io
 
 log = logging.getLogger(__name__)
 ImageLike = Union[str, os.PathLike, np.ndarray]
+
+# Degenerate inputs (see the module docstring). Over the 592 RoadScene and METU
+# images in ../shared/data at 320 px the smallest standard deviation is 0.093 and the
+# smallest detail 0.016: these bounds sit 8-9x below real images.
+MIN_STD = 0.01
+MIN_DETAIL = 0.002
+MAX_UPSAMPLE = 8.0
+# Estimated working memory of the dense coarse similarity (row_chunk=0) and of
+# one batch of fine windows (fine_chunk=0, or a chunk >= the slots) above which
+# a match is refused.
+MAX_WORKING_BYTES = 4 << 30
+
+
+class DegenerateImageWarning(UserWarning):
+  """An image the matcher returns no matches for: constant, textureless or far upsampled."""
 
 WEIGHTS_HELP = (
     'Pass the official checkpoints (weights_xoftr_640.ckpt, weights_xoftr_840.ckpt, linked '
@@ -64,6 +99,8 @@ def load_image(image: ImageLike) -> np.ndarray:
       raise ValueError(f'image {path} could not be read (not an image format OpenCV knows)')
     return arr.astype(np.float32) / 255.0
   arr = np.asarray(image)
+  if arr.size == 0:
+    raise ValueError(f'image array is empty (shape {arr.shape})')
   if arr.ndim == 3 and arr.shape[-1] == 1:
     arr = arr[..., 0]
   if arr.ndim == 3 and arr.shape[-1] == 3:
@@ -85,10 +122,16 @@ def load_image(image: ImageLike) -> np.ndarray:
 def resize_for_model(image: np.ndarray, resize: int | None, df: int):
   """Official test-time resize -> (image `[h, w]`, scale (w / w_new, h / h_new)).
 
-  With `resize` falsy the native size is kept and must already be a multiple of `df`.
+  With `resize` falsy the native size is kept and must already be a multiple of `df`
+  and at most `config_utils.MAX_SIDE`.
   """
   h, w = image.shape
   if not resize:
+    if max(h, w) > config_utils.MAX_SIDE:
+      raise ValueError(f'image size {h}x{w} (HxW) is over {config_utils.MAX_SIDE} pixels at '
+                       'native size (resize 0); give a resize (e.g. 640)')
+    if h < 2 * df or w < 2 * df:
+      raise ValueError(f'image size {h}x{w} (HxW) is too small: at least {2 * df} pixels a side')
     if h % df or w % df:
       raise ValueError(f'image size {h}x{w} (HxW) is not a multiple of {df}; use a resize '
                        f'(e.g. 640) or crop/pad it')
@@ -107,27 +150,53 @@ def bucket_shape(shape, multiple: int) -> tuple[int, int]:
   return tuple(-(-n // multiple) * multiple for n in shape[:2])
 
 
+def degenerate(gray: np.ndarray, model_input: np.ndarray) -> str | None:
+  """Why an image gives no trustworthy matches, or None (module docstring; `MIN_STD`,
+  `MIN_DETAIL`, `MAX_UPSAMPLE`). gray `[H, W]` original, model_input `[h, w]` resized."""
+  upsample = max(model_input.shape) / max(gray.shape)
+  if upsample > MAX_UPSAMPLE:
+    return (f'{gray.shape[0]}x{gray.shape[1]} is upsampled {upsample:.1f}x (more than '
+            f'{MAX_UPSAMPLE:g}x) to {model_input.shape[0]}x{model_input.shape[1]}: too little '
+            'detail to match; give a larger image or a smaller preprocess.resize')
+  std = float(model_input.std())
+  # Away from the border, where the blur's reflection would make a kink of a smooth ramp.
+  detail = float((model_input - cv2.GaussianBlur(model_input, (0, 0), 2.0))[6:-6, 6:-6].std())
+  if std < MIN_STD or detail < MIN_DETAIL:
+    return (f'is constant or textureless (standard deviation {std:.4f}, detail {detail:.4f}; '
+            f'at least {MIN_STD} and {MIN_DETAIL} are needed)')
+  return None
+
+
+def inside(keypoints: np.ndarray, shape) -> np.ndarray:
+  """`[N]` bool: (x, y) keypoints `[N, 2]` within the pixel area of an `(H, W)` image."""
+  h, w = shape[:2]
+  x, y = keypoints[:, 0], keypoints[:, 1]
+  return (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
+
+
+def _empty_result() -> dict[str, np.ndarray]:
+  return {'keypoints0': np.zeros((0, 2), np.float32), 'keypoints1': np.zeros((0, 2), np.float32),
+          'confidence': np.zeros((0,), np.float32), 'num_overflow': np.int64(0)}
+
+
 class Matcher:
   """A jit-compiled XoFTR matcher with loaded weights.
 
   One compilation per distinct pair of (bucketed) input shapes, batch 1;
-  `compiled_shapes` lists them.
+  `compiled_shapes` lists them. The config is validated
+  (`config_utils.validate`): a bad value is a ValueError naming the key.
   """
 
   def __init__(self, variables, config: ml_collections.ConfigDict):
-    self.config = config
+    self.config = config_utils.validate(config)
     self.net = model_lib.build(config)
     self.variables = jax.device_put(variables)
-    bucket = config.preprocess.get('bucket', 0)
-    if bucket and bucket % config.preprocess.df:
-      raise ValueError(f'preprocess.bucket={bucket} must be a multiple of preprocess.df='
-                       f'{config.preprocess.df} (or 0: no bucketing)')
     self.pad_square = bool(config.preprocess.get('pad_square', False))
-    self.bucket = 0 if self.pad_square else bucket
+    self.bucket = 0 if self.pad_square else config.preprocess.get('bucket', 0)
     self._forward = jax.jit(
-        lambda v, a, b, s0, s1, n0, n1, m0, m1: self.net.apply(
-            v, a, b, m0, m1, scale0=s0, scale1=s1, size0=n0, size1=n1),
-        compiler_options=model_lib.compiler_options())
+        lambda v, a, b, s0, s1, n0, n1, m0, m1, k: self.net.apply(
+            v, a, b, m0, m1, scale0=s0, scale1=s1, size0=n0, size1=n1, max_matches=k),
+        static_argnums=9, compiler_options=model_lib.compiler_options())
     self._compiled = {}
 
   @property
@@ -135,31 +204,68 @@ class Matcher:
     """The (image0, image1) input shapes compiled so far (one executable each)."""
     return list(self._compiled)
 
+  def slots(self, shape0, shape1) -> int:
+    """Coarse match slots for inputs of these (H, W): `max_matches`, clamped to the
+    L + S candidates the pair can have."""
+    stride = self.config.model.resolution[0]
+    cells = lambda hw: (hw[0] // stride) * (hw[1] // stride)
+    return max(1, min(self.config.model.match_coarse.max_matches, cells(shape0) + cells(shape1)))
+
+  def check_memory(self, shape0, shape1, k: int) -> None:
+    """Refuses dense paths whose working memory for inputs of these (H, W) would exceed
+    `MAX_WORKING_BYTES` (an estimate: the similarity and its two softmaxes; fine windows
+    of both images at both levels with their attention intermediates)."""
+    m = self.config.model
+    stride = m.resolution[0]
+    cells = lambda hw: (hw[0] // stride) * (hw[1] // stride)
+    gib = lambda n: f'{n / (1 << 30):.1f} GiB'
+    dense = 3 * 4 * cells(shape0) * cells(shape1)
+    if not m.match_coarse.get('row_chunk', 0) and dense > MAX_WORKING_BYTES:
+      raise ValueError(f'model.match_coarse.row_chunk=0 (the dense similarity) needs about '
+                       f'{gib(dense)} for inputs {shape0} and {shape1}, over '
+                       f'{gib(MAX_WORKING_BYTES)}; set a row_chunk (e.g. 128) or a smaller '
+                       'preprocess.resize')
+    chunk = m.get('fine_chunk', 0)
+    at_once = k if not chunk or chunk >= k else chunk
+    d0, d1 = m.resnet.block_dims[:2]
+    per_slot = 2 * 4 * 16 * (m.fine_window_size ** 2 * d0 + m.medium_window_size ** 2 * d1)
+    if at_once * per_slot > MAX_WORKING_BYTES:
+      raise ValueError(f'{at_once} fine windows at once (model.fine_chunk={chunk}, '
+                       f'model.match_coarse.max_matches={m.match_coarse.max_matches}) need '
+                       f'about {gib(at_once * per_slot)}, over {gib(MAX_WORKING_BYTES)}; set '
+                       'model.fine_chunk (e.g. 128) or fewer max_matches')
+
   def _call(self, *args):
     """The forward on (image0, image1, scale0, scale1, size0, size1, mask0, mask1); compiles
     once per shape."""
+    shape0, shape1 = args[0].shape[1:3], args[1].shape[1:3]
+    k = self.slots(shape0, shape1)
     key = (args[0].shape, args[1].shape)
     if key not in self._compiled:
-      self._compiled[key] = self._forward.lower(self.variables, *args).compile()
+      self.check_memory(shape0, shape1, k)
+      self._compiled[key] = self._forward.lower(self.variables, *args, k).compile()
       model_lib.release_compile_memory()
     return self._compiled[key](self.variables, *args)
 
   @classmethod
   def from_checkpoint(cls, path=None, config: ml_collections.ConfigDict | str | None = None,
-                      overrides: Mapping[str, Any] | None = None) -> 'Matcher':
+                      overrides: Mapping[str, Any] | None = None,
+                      max_bytes: int | None = None) -> 'Matcher':
     """Loads an official `.ckpt` or a project `.npz`; None: the shipped weights.
 
     `config`: a ConfigDict, a config name/path, or None (the config stored in a
     project file, else `configs/xoftr_default.py`). `overrides`: dotted keys set
     on top of it, e.g. `{'preprocess.resize': 640, 'model.match_coarse.thr': 0.3}`.
-    The file is read once.
+    The file is read once, within `max_bytes` (`checkpoint.DEFAULT_MAX_BYTES`).
+    Bad files are `checkpoint.CheckpointError`s, bad settings ValueErrors, each
+    naming the file or the key.
     """
     path = pretrained.path() if path is None else pathlib.Path(path)
     if not path.is_file():
       raise FileNotFoundError(f'weights file {path} does not exist. {WEIGHTS_HELP}')
     if isinstance(config, str):
       config = config_utils.load_config(config)
-    weights = checkpoint.open_weights(path)
+    weights = checkpoint.open_weights(path, max_bytes)
     if config is None:
       config = config_utils.on_defaults(weights.config or {})
     config = config_utils.apply_overrides(config, overrides)
@@ -173,10 +279,20 @@ class Matcher:
 
   def match(self, image0: ImageLike, image1: ImageLike) -> dict[str, np.ndarray]:
     """Matches two images -> `keypoints0 [N, 2]`, `keypoints1 [N, 2]` (x, y, original
-    pixels), `confidence [N]` (only valid matches), plus `num_overflow` (coarse
-    candidates that did not fit in `max_matches` slots; 0 normally)."""
-    x0, s0, _ = self.prepare(image0)
-    x1, s1, _ = self.prepare(image1)
+    pixels, inside the images), `confidence [N]` (only valid matches), plus
+    `num_overflow` (coarse candidates that did not fit in `max_matches` slots; 0
+    normally). A degenerate image (module docstring) gives a
+    `DegenerateImageWarning` and no matches."""
+    x0, s0, g0 = self.prepare(image0)
+    x1, s1, g1 = self.prepare(image1)
+    problems = [(n, im, degenerate(g, x[0, ..., 0]))
+                for n, (im, g, x) in enumerate(((image0, g0, x0), (image1, g1, x1)))]
+    problems = [(n, im, why) for n, im, why in problems if why]
+    for n, im, why in problems:
+      name = f'image{n} {im}' if isinstance(im, (str, os.PathLike)) else f'image{n}'
+      warnings.warn(f'{name} {why}; no matches returned', DegenerateImageWarning, stacklevel=2)
+    if problems:
+      return _empty_result()
     sizes = masks = (None, None)
     if self.pad_square:
       # The training data's padding (data.io, as io.prepare_gray pads) and coarse masks.
@@ -196,9 +312,13 @@ class Matcher:
       log.warning('%d coarse candidates did not fit in max_matches=%d slots and were dropped '
                   '(lowest confidence first); raise config.model.match_coarse.max_matches',
                   overflow, self.config.model.match_coarse.max_matches)
+    kp0, kp1 = np.asarray(out.keypoints0[0])[valid], np.asarray(out.keypoints1[0])[valid]
+    keep = inside(kp0, g0.shape) & inside(kp1, g1.shape)
+    if not keep.all():
+      log.debug('%d matches with a keypoint outside its image dropped', int((~keep).sum()))
     return {
-        'keypoints0': np.asarray(out.keypoints0[0])[valid],
-        'keypoints1': np.asarray(out.keypoints1[0])[valid],
-        'confidence': np.asarray(out.confidence[0])[valid],
+        'keypoints0': kp0[keep],
+        'keypoints1': kp1[keep],
+        'confidence': np.asarray(out.confidence[0])[valid][keep],
         'num_overflow': np.int64(overflow),
     }
