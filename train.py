@@ -69,7 +69,9 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)  # orbax is chatty at INFO
     distributed.maybe_initialize()
     from xoftr_jax import training  # pylint: disable=g-import-not-at-top  (after distributed init)
-    result = training.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+    # Absolute: orbax refuses a relative workdir, at the first checkpoint.
+    workdir = str(pathlib.Path(_WORKDIR.value).absolute())
+    result = training.train_and_evaluate(_CONFIG.value, workdir)
   except Exception as e:  # pylint: disable=broad-except  (one line, whatever failed)
     _fail(e, _DEBUG.value)
   summary = {k: v for k, v in result.items() if k not in ('state', 'history')}
