@@ -173,13 +173,13 @@ def _check_member(info: zipfile.ZipInfo, nbytes: int | None = None) -> None:
   if info.compress_type == zipfile.ZIP_STORED and info.compress_size != info.file_size:
     raise CheckpointError(f'member {name!r} is stored with {info.compress_size:,} bytes but '
                           f'declares {info.file_size:,}')
+  if nbytes is not None and info.file_size != nbytes:
+    raise CheckpointError(f'member {name!r} holds {info.file_size:,} bytes but the file '
+                          f'declares {nbytes:,}')
   if (info.file_size > _RATIO_FREE_BYTES
       and info.file_size > MAX_INFLATE_RATIO * max(info.compress_size, 1)):
     raise CheckpointError(f'member {name!r} inflates {info.compress_size:,} bytes to '
                           f'{info.file_size:,} (more than {MAX_INFLATE_RATIO}x); refused')
-  if nbytes is not None and info.file_size != nbytes:
-    raise CheckpointError(f'member {name!r} holds {info.file_size:,} bytes but the file '
-                          f'declares {nbytes:,}')
 
 
 def _read_exact(f, nbytes: int, name: str) -> np.ndarray:

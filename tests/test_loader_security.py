@@ -1,0 +1,844 @@
+"""The weights readers against hand-made hostile files (issue #16), written as an attacker would.
+
+Every file here is crafted in the test itself: torch-style zip archives whose
+pickle is assembled opcode by opcode (`op_*`), using only the globals the
+reader allows, and `.npz` files with forged headers. Each must be refused with
+a `CheckpointError` naming the problem, without reading more memory than the
+file declares (measured in a subprocess with `ru_maxrss`) and without changing
+any object of the process (`_snapshot`). A well-formed file of the same
+construction loads, so a refusal is the attack's, not the crafting's.
+"""
+import collections
+import inspect
+import json
+import os
+import pickle
+import struct
+import subprocess
+import sys
+import textwrap
+import zipfile
+from collections import OrderedDict
+
+import cv2
+import numpy as np
+import pytest
+
+from xoftr_jax import checkpoint, cli, config_utils, model as model_lib
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MiB = 1 << 20
+
+# --------------------------------------------------------------------------- pickle assembler
+
+
+def op_str(text: str) -> bytes:
+  data = text.encode()
+  return pickle.BINUNICODE + struct.pack('<I', len(data)) + data
+
+
+def op_int(n: int) -> bytes:
+  if -2 ** 31 <= n < 2 ** 31:
+    return pickle.BININT + struct.pack('<i', n)
+  data = pickle.encode_long(n)
+  return pickle.LONG1 + bytes([len(data)]) + data
+
+
+def op_tuple(*items: bytes) -> bytes:
+  return pickle.MARK + b''.join(items) + pickle.TUPLE
+
+
+def op_global(module: str, name: str) -> bytes:
+  return pickle.GLOBAL + f'{module}\n{name}\n'.encode()
+
+
+def op_call(fn: bytes, *args: bytes) -> bytes:
+  return fn + op_tuple(*args) + pickle.REDUCE
+
+
+def op_dict(items) -> bytes:
+  """items: [(key bytes, value bytes)]."""
+  body = b''.join(k + v for k, v in items)
+  return pickle.EMPTY_DICT + (pickle.MARK + body + pickle.SETITEMS if items else b'')
+
+
+def op_ordered_dict() -> bytes:
+  return op_call(op_global('collections', 'OrderedDict'))
+
+
+def op_storage(key: str, numel: int, storage_type: str = 'FloatStorage') -> bytes:
+  return op_tuple(op_str('storage'), op_global('torch', storage_type), op_str(key),
+                  op_str('cpu'), op_int(numel)) + pickle.BINPERSID
+
+
+def op_tensor(storage: bytes, offset, size, stride) -> bytes:
+  ints = lambda xs: op_tuple(*(op_int(x) for x in xs))
+  return op_call(op_global('torch._utils', '_rebuild_tensor_v2'), storage,
+                 op_int(offset) if isinstance(offset, int) else offset, ints(size), ints(stride),
+                 pickle.NEWFALSE, op_ordered_dict())
+
+
+def op_lightning(entries) -> bytes:
+  """{'state_dict': {key: tensor}} for [(key, tensor bytes)]."""
+  return op_dict([(op_str('state_dict'), op_dict([(op_str(k), v) for k, v in entries]))])
+
+
+def pickled(body: bytes) -> bytes:
+  return pickle.PROTO + b'\x02' + body + pickle.STOP
+
+
+def write_ckpt(path, body: bytes, storages=None, raw=False, byteorder='little'):
+  """A torch zip archive: `archive/data.pkl` (`body`, wrapped in PROTO/STOP unless `raw`)
+  and `archive/data/<key>` members (bytes)."""
+  with zipfile.ZipFile(path, 'w') as zf:
+    zf.writestr('archive/data.pkl', body if raw else pickled(body))
+    zf.writestr('archive/byteorder', byteorder)
+    for key, data in (storages or {}).items():
+      zf.writestr(f'archive/data/{key}', data)
+  return path
+
+
+def floats(*values) -> bytes:
+  return np.asarray(values, np.float32).tobytes()
+
+
+# --------------------------------------------------------------------------- torch.save stand-in
+
+
+def torch_save(path, obj):
+  """`obj` written as torch.save does (protocol 2, `_rebuild_tensor_v2` of typed storages
+  as persistent ids), without torch: numpy arrays stand for tensors."""
+  import types  # pylint: disable=import-outside-toplevel
+  fake, fake_utils = types.ModuleType('torch'), types.ModuleType('torch._utils')
+
+  def make(name, module):
+    cls = type(name, (), {})
+    cls.__module__, cls.__qualname__ = module, name
+    return cls
+
+  storage_types = {np.dtype(np.float32): make('FloatStorage', 'torch'),
+                   np.dtype(np.int64): make('LongStorage', 'torch')}
+
+  def _rebuild_tensor_v2(*args):
+    raise AssertionError('never called while writing')
+  _rebuild_tensor_v2.__module__, _rebuild_tensor_v2.__qualname__ = 'torch._utils', '_rebuild_tensor_v2'
+  for cls in storage_types.values():
+    setattr(fake, cls.__qualname__, cls)
+  fake_utils._rebuild_tensor_v2, fake._utils = _rebuild_tensor_v2, fake_utils
+  storages = {}
+
+  class Storage:
+    def __init__(self, array):
+      self.key, self.array = str(len(storages)), np.ascontiguousarray(array).reshape(-1)
+      storages[self.key] = self.array
+
+  class Tensor:
+    def __init__(self, array):
+      self.array = np.asarray(array)
+
+    def __reduce__(self):
+      a = self.array
+      stride = tuple(s // a.itemsize for s in np.array(a, order="C").strides)
+      return _rebuild_tensor_v2, (Storage(a), 0, a.shape, stride, False, OrderedDict())
+
+  def wrap(o):
+    if isinstance(o, np.ndarray):
+      return Tensor(o)
+    if isinstance(o, OrderedDict):
+      out = OrderedDict((k, wrap(v)) for k, v in o.items())
+      out.__dict__.update(o.__dict__)
+      return out
+    if isinstance(o, collections.Counter):
+      return o
+    if isinstance(o, dict):
+      return {k: wrap(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+      return type(o)(wrap(v) for v in o)
+    return o
+
+  class Pickler(pickle.Pickler):
+    def persistent_id(self, o):
+      if isinstance(o, Storage):
+        return ('storage', storage_types[o.array.dtype], o.key, 'cpu', o.array.size)
+      return None
+
+  saved = {k: sys.modules.get(k) for k in ('torch', 'torch._utils')}
+  sys.modules['torch'], sys.modules['torch._utils'] = fake, fake_utils
+  try:
+    import io  # pylint: disable=import-outside-toplevel
+    buf = io.BytesIO()
+    Pickler(buf, protocol=2).dump(wrap(obj))
+  finally:
+    for k, v in saved.items():
+      if v is None:
+        sys.modules.pop(k, None)
+      else:
+        sys.modules[k] = v
+  with zipfile.ZipFile(path, 'w') as zf:
+    zf.writestr('archive/data.pkl', buf.getvalue())
+    zf.writestr('archive/byteorder', 'little')
+    for key, arr in storages.items():
+      zf.writestr(f'archive/data/{key}', arr.tobytes())
+  return path
+
+
+# --------------------------------------------------------------------------- process state
+
+
+def _snapshot():
+  """Everything a hostile pickle might try to change: the allowed classes and the reader."""
+  snap = {name: dict(vars(cls)) for name, cls in
+          (('Counter', collections.Counter), ('OrderedDict', OrderedDict), ('dict', dict))}
+  for name, obj in vars(checkpoint).items():
+    if inspect.isfunction(obj):
+      snap[name] = (obj.__code__, obj.__defaults__, obj.__kwdefaults__, obj.__name__,
+                    obj.__qualname__, dict(obj.__dict__))
+    elif inspect.isclass(obj) and obj.__module__ == checkpoint.__name__:
+      snap[name] = dict(vars(obj))
+  snap['_GLOBALS'] = dict(checkpoint._GLOBALS)
+  snap['_GLOBALS state'] = {k: (g._name, g._fn) for k, g in checkpoint._GLOBALS.items()
+                            if isinstance(g, checkpoint._Global)}
+  return snap
+
+
+# --------------------------------------------------------------------------- the well-formed case
+
+
+def test_crafted_files_load_when_well_formed(tmp_path):
+  """Control: the assembler's honest files load, views included (so refusals below are the attacks')."""
+  base = floats(*range(12))
+  path = write_ckpt(tmp_path / 'ok.ckpt', op_lightning([
+      ('matcher.a', op_tensor(op_storage('0', 12), 0, (3, 4), (4, 1))),
+      ('b', op_tensor(op_storage('0', 12), 2, (2, 2), (1, 4))),           # strided view
+      ('c', op_tensor(op_storage('1', 1), 0, (), ())),
+      ('d', op_tensor(op_storage('0', 12), 12, (0,), (1,))),             # empty, at the end
+  ]), {'0': base, '1': floats(5)})
+  sd = checkpoint.read_torch_state_dict(path)
+  ref = np.arange(12, dtype=np.float32)
+  np.testing.assert_array_equal(sd['a'], ref.reshape(3, 4))
+  np.testing.assert_array_equal(sd['b'], [[ref[2], ref[6]], [ref[3], ref[7]]])
+  assert sd['c'] == 5.0 and sd['d'].shape == (0,)
+  assert all(v.flags.c_contiguous and v.flags.owndata for v in sd.values())
+
+
+def test_official_lightning_layout_loads(tmp_path, fixtures_dir):
+  """What a real Lightning checkpoint holds beside the weights loads, and only the state dict
+  is read: `_metadata` on the OrderedDict (a BUILD), optimizer states with tensors,
+  MultiStepLR milestones as a Counter, callbacks, versions."""
+  state = checkpoint.read_torch_state_dict(fixtures_dir / 'xoftr_small_random.ckpt')
+  sd = OrderedDict(('matcher.' + k, v) for k, v in state.items())
+  sd._metadata = OrderedDict([('', {'version': 1}), ('matcher', {'version': 1})])
+  exp_avg = {i: {'step': np.full((), 3.0, np.float32),
+                 'exp_avg': np.zeros(4, np.float32)} for i in range(3)}
+  lightning = {
+      'epoch': 29, 'global_step': 1234, 'pytorch-lightning_version': '1.3.5',
+      'state_dict': sd,
+      'callbacks': {'ModelCheckpoint': {'best_model_score': np.full((), 0.5, np.float32),
+                                        'best_model_path': '/runs/x.ckpt', 'dirpath': '/runs'}},
+      'optimizer_states': [{'state': exp_avg, 'param_groups': [
+          {'lr': 1e-3, 'betas': (0.9, 0.999), 'weight_decay': 0.1, 'params': [0, 1, 2]}]}],
+      'lr_schedulers': [{'milestones': collections.Counter({8: 1, 12: 1, 16: 1}), 'gamma': 0.5,
+                         'base_lrs': [1e-3], 'last_epoch': 29, '_step_count': 30}],
+  }
+  path = torch_save(tmp_path / 'lightning.ckpt', lightning)
+  loaded = checkpoint.read_torch_state_dict(path)
+  assert list(loaded) == list(state)
+  for k in state:
+    np.testing.assert_array_equal(loaded[k], state[k])
+  net = model_lib.build(config_utils.load_config('xoftr_small'))
+  checkpoint.read_weights(path, model_lib.variable_shapes(net))   # fits the model
+
+
+# --------------------------------------------------------------------------- views out of their storage
+
+
+@pytest.mark.parametrize('offset, size, stride, match', [
+    (2, (4,), (1,), 'reach element'),                  # runs past the end
+    (0, (2, 2), (100, 1), 'reach element'),            # a stride that reads beyond the storage
+    (0, (3,), (2 ** 40,), 'reach element'),            # an address far away (was a SIGSEGV)
+    (-100, (4,), (1,), 'offset'),                      # negative offsets indexed from the end
+    (0, (4,), (-1,), 'stride'),
+    (5, (0,), (1,), 'reach element'),                  # even empty, not past the end
+    (op_str('0'), (4,), (1,), 'offset'),              # an offset that is not an int
+])
+def test_tensor_views_must_lie_in_their_storage(tmp_path, offset, size, stride, match):
+  path = write_ckpt(tmp_path / 'view.ckpt', op_lightning(
+      [('w', op_tensor(op_storage('0', 4), offset, size, stride))]), {'0': floats(1, 2, 3, 4)})
+  with pytest.raises(checkpoint.CheckpointError, match=match):
+    checkpoint.read_torch_state_dict(path)
+
+
+@pytest.mark.parametrize('storage, match', [
+    (op_ordered_dict(), 'instead of a storage'),                         # any object as storage
+    (op_call(op_global('collections', 'Counter')), 'instead of a storage'),
+    (op_global('torch', 'FloatStorage'), 'instead of a storage'),        # the type, not a storage
+    (op_global('collections', 'Counter'), 'instead of a storage'),
+])
+def test_storage_argument_must_come_from_persistent_load(tmp_path, storage, match):
+  path = write_ckpt(tmp_path / 'fake.ckpt', op_lightning([('w', op_tensor(storage, 0, (4,), (1,)))]))
+  with pytest.raises(checkpoint.CheckpointError, match=match):
+    checkpoint.read_torch_state_dict(path)
+
+
+@pytest.mark.parametrize('pid, storages, match', [
+    (op_storage('0', 8), {'0': floats(1, 2)}, 'holds 8 bytes but the file declares 32'),
+    (op_storage('0', 2, 'DoubleStorage'), {'0': floats(1, 2)}, 'declares 16'),
+    (op_storage('9', 2), {'0': floats(1, 2)}, 'no member'),
+    (op_storage('../../etc', 2), {}, 'not a plain name'),
+    (op_tuple(op_str('storage'), op_str('FloatStorage'), op_str('0'), op_str('cpu'),
+              op_int(2)) + pickle.BINPERSID, {'0': floats(1, 2)}, 'storage type'),
+    (op_tuple(op_str('storage'), op_global('torch', 'FloatStorage'), op_str('0'), op_str('cpu'),
+              op_int(-2)) + pickle.BINPERSID, {'0': floats(1, 2)}, 'non-negative'),
+    (op_str('not a pid') + pickle.BINPERSID, {}, 'persistent id'),
+])
+def test_storages_must_match_their_members(tmp_path, pid, storages, match):
+  path = write_ckpt(tmp_path / 'pid.ckpt', op_lightning([('w', op_tensor(pid, 0, (2,), (1,)))]),
+                    storages)
+  with pytest.raises(checkpoint.CheckpointError, match=match):
+    checkpoint.read_torch_state_dict(path)
+
+
+def test_conflicting_declarations_of_one_storage(tmp_path):
+  path = write_ckpt(tmp_path / 'twice.ckpt', op_lightning([
+      ('a', op_tensor(op_storage('0', 2), 0, (2,), (1,))),
+      ('b', op_tensor(op_storage('0', 1), 0, (1,), (1,)))]), {'0': floats(1, 2)})
+  with pytest.raises(checkpoint.CheckpointError, match='declared twice'):
+    checkpoint.read_torch_state_dict(path)
+
+
+def test_complex_and_unknown_storages_are_refused(tmp_path):
+  path = write_ckpt(tmp_path / 'complex.ckpt', op_lightning(
+      [('w', op_tensor(op_storage('0', 2, 'ComplexFloatStorage'), 0, (2,), (1,)))]),
+      {'0': floats(1, 2, 3, 4)})
+  with pytest.raises(checkpoint.CheckpointError, match='global torch.ComplexFloatStorage'):
+    checkpoint.read_torch_state_dict(path)
+
+
+def test_size_limits_apply_before_reading(tmp_path):
+  """A stride-0 tensor of 4 GiB over one float, and any file over max_bytes, are refused."""
+  path = write_ckpt(tmp_path / 'stride0.ckpt', op_lightning(
+      [('w', op_tensor(op_storage('0', 1), 0, (1 << 30,), (0,)))]), {'0': floats(1)})
+  with pytest.raises(checkpoint.CheckpointError, match='over the 1,073,741,824-byte limit'):
+    checkpoint.read_torch_state_dict(path)
+  ok = write_ckpt(tmp_path / 'ok.ckpt', op_lightning(
+      [('w', op_tensor(op_storage('0', 1 << 18), 0, (1 << 18,), (1,)))]), {'0': bytes(MiB)})
+  assert checkpoint.read_torch_state_dict(ok)['w'].shape == (1 << 18,)
+  with pytest.raises(checkpoint.CheckpointError, match='the state dict takes 2,097,152 bytes'):
+    checkpoint.read_torch_state_dict(ok, max_bytes=3 * MiB // 2)   # storage + copy: 2 MiB
+  with pytest.raises(checkpoint.CheckpointError, match='over the 524,288-byte limit'):
+    checkpoint.read_torch_state_dict(ok, max_bytes=MiB // 2)       # the file itself
+
+
+# --------------------------------------------------------------------------- BUILD / setattr / containers
+
+
+def _build(target: bytes, state: bytes) -> bytes:
+  return target + state + pickle.BUILD
+
+
+_SLOTSTATE = lambda items: op_tuple(pickle.NONE, op_dict(items))
+_ATTACKS = {
+    # Replace a method of collections.Counter for the whole process (slot-state setattr).
+    'counter-method': _build(op_global('collections', 'Counter'),
+                             _SLOTSTATE([(op_str('most_common'), op_str('pwned'))])),
+    'counter-dict': _build(op_global('collections', 'Counter'),
+                           op_dict([(op_str('update'), op_str('pwned'))])),
+    # Rename / re-default the reader's own rebuild function.
+    'rebuild-name': _build(op_global('torch._utils', '_rebuild_tensor_v2'),
+                           _SLOTSTATE([(op_str('__name__'), op_str('x'))])),
+    'rebuild-defaults': _build(op_global('torch._utils', '_rebuild_tensor_v2'),
+                               _SLOTSTATE([(op_str('__defaults__'), op_tuple())])),
+    'storage-type': _build(op_global('torch', 'FloatStorage'),
+                           _SLOTSTATE([(op_str('dtype'), op_str('object'))])),
+    'ordered-dict-class': _build(op_global('collections', 'OrderedDict'),
+                                 _SLOTSTATE([(op_str('__init__'), op_str('x'))])),
+    # An instance given an array interface that names an address (a memory read).
+    'array-interface': _build(op_ordered_dict(), op_dict([(op_str('__array_interface__'), op_dict([
+        (op_str('data'), op_tuple(op_int(4096), pickle.NEWFALSE))]))])),
+    'counter-instance': _build(op_call(op_global('collections', 'Counter')),
+                               op_dict([(op_str('__array_interface__'), op_int(1))])),
+    'tensor': _build(op_tensor(op_storage('0', 1), 0, (1,), (1,)),
+                     op_dict([(op_str('x'), op_int(1))])),
+    'storage': _build(op_storage('0', 1), _SLOTSTATE([(op_str('numel'), op_int(10 ** 9))])),
+    # Containers on allowed objects.
+    'setitem-global': op_global('collections', 'Counter') + op_str('k') + op_str('v') + pickle.SETITEM,
+    'append-global': op_global('collections', 'OrderedDict') + op_str('v') + pickle.APPEND,
+    'ordered-dict-args': op_call(op_global('collections', 'OrderedDict'), op_str('abc')),
+    'counter-args': op_call(op_global('collections', 'Counter'), op_str('abc')),
+    'rebuild-extra-args': op_call(op_global('torch._utils', '_rebuild_tensor_v2'),
+                                  op_storage('0', 1), op_int(0), op_tuple(op_int(1)),
+                                  op_tuple(op_int(1)), pickle.NEWFALSE, op_ordered_dict(),
+                                  pickle.NONE, op_int(7)),
+}
+
+
+@pytest.mark.parametrize('name', sorted(_ATTACKS))
+def test_allowed_objects_cannot_be_changed(tmp_path, name):
+  before = _snapshot()
+  counter_methods = {n: getattr(collections.Counter, n) for n in ('most_common', 'update')}
+  body = op_dict([(op_str('state_dict'), op_dict([(op_str('w'), op_tensor(
+      op_storage('0', 1), 0, (1,), (1,)))])), (op_str('x'), _ATTACKS[name])])
+  path = write_ckpt(tmp_path / f'{name}.ckpt', body, {'0': floats(1)})
+  with pytest.raises(checkpoint.CheckpointError):
+    checkpoint.read_torch_state_dict(path)
+  assert _snapshot() == before
+  assert {n: getattr(collections.Counter, n) for n in counter_methods} == counter_methods
+  assert collections.Counter('aab').most_common(1) == [('a', 2)]
+  assert checkpoint._rebuild_tensor.__name__ == '_rebuild_tensor'
+
+
+def test_the_pickle_sees_no_class_or_function():
+  """find_class hands out sealed objects only; none takes an attribute."""
+  for key, obj in checkpoint._GLOBALS.items():
+    assert isinstance(obj, checkpoint._Sealed), key
+    assert not inspect.isclass(obj) and not inspect.isfunction(obj), key
+    with pytest.raises(checkpoint.CheckpointError):
+      setattr(obj, 'x', 1)
+    with pytest.raises(checkpoint.CheckpointError):
+      obj.__setstate__({})
+    assert not hasattr(obj, '__dict__'), key
+  assert set(checkpoint._GLOBALS) == {
+      ('torch._utils', '_rebuild_tensor_v2'), ('collections', 'OrderedDict'),
+      ('collections', 'Counter'), *(('torch', n) for n in checkpoint._STORAGE_DTYPES)}
+
+
+# --------------------------------------------------------------------------- the pickle stream
+
+
+@pytest.mark.parametrize('body, match', [
+    (pickle.LONG_BINPUT + struct.pack('<I', 2 ** 31) + pickle.NONE, 'memo index'),  # 16 GB memo
+    (pickle.BINPUT + b'\x05' + pickle.NONE, 'memo index'),
+    (pickle.BINGET + b'\x00', 'never stored'),
+    (op_global('builtins', 'set') + op_tuple(), 'global builtins.set'),
+    (op_global('builtins', 'eval') + op_tuple(op_str('1')) + pickle.REDUCE, 'global builtins.eval'),
+    (pickle.MARK + op_global('collections', 'Counter') + pickle.OBJ, 'opcode OBJ'),
+    (op_global('collections', 'Counter') + op_tuple() + pickle.NEWOBJ, 'opcode NEWOBJ'),
+    (pickle.MARK + b'ios\nsystem\n', 'opcode INST'),
+    (pickle.EXT1 + b'\x01', 'opcode EXT1'),
+    (pickle.PERSID + b'0\n', 'opcode PERSID'),
+    (pickle.BINUNICODE8 + struct.pack('<Q', 1 << 40) + b'x', 'corrupt pickle'),  # declares 1 TB
+    (op_str('x') * 3, 'no state dict'),
+])
+def test_pickle_stream_is_scanned_before_it_runs(tmp_path, body, match):
+  path = write_ckpt(tmp_path / 'stream.ckpt', pickle.PROTO + b'\x02' + body + pickle.STOP, raw=True)
+  with pytest.raises(checkpoint.CheckpointError, match=match):
+    checkpoint.read_torch_state_dict(path)
+
+
+def test_pickle_object_budget(tmp_path):
+  """A small pickle that builds many objects is refused for its estimate, not run."""
+  body = pickle.EMPTY_LIST + (pickle.EMPTY_DICT + pickle.APPEND) * 200_000
+  path = write_ckpt(tmp_path / 'objects.ckpt', pickled(body), raw=True)
+  with pytest.raises(checkpoint.CheckpointError, match='bytes of objects'):
+    checkpoint.read_torch_state_dict(path, max_bytes=16 * MiB)
+
+
+# --------------------------------------------------------------------------- archives
+
+
+def _patch_sizes(path, name: str, file_size: int) -> None:
+  """Makes the zip headers of member `name` declare `file_size` (a zip that lies)."""
+  data = bytearray(path.read_bytes())
+  encoded = name.encode()
+  for sig, size_at in ((b'PK\x03\x04', 22), (b'PK\x01\x02', 24)):
+    start = 0
+    while True:
+      i = data.find(sig, start)
+      if i < 0:
+        break
+      name_at = i + (30 if sig == b'PK\x03\x04' else 46)
+      if data[name_at:name_at + len(encoded)] == encoded:
+        data[i + size_at:i + size_at + 4] = struct.pack('<I', file_size)
+      start = i + 4
+  path.write_bytes(bytes(data))
+
+
+def _bomb_ckpt(path, numel: int, declared: int | None = None):
+  """A member of `numel` zero floats, deflated (~1000:1), and a pickle declaring `declared`."""
+  declared = numel if declared is None else declared
+  with zipfile.ZipFile(path, 'w', zipfile.ZIP_DEFLATED) as zf:
+    zf.writestr('archive/data.pkl', pickled(op_lightning(
+        [('w', op_tensor(op_storage('0', declared), 0, (declared,), (1,)))])))
+    with zf.open('archive/data/0', 'w') as f:
+      block = bytes(4 * MiB)
+      for _ in range(numel * 4 // len(block)):
+        f.write(block)
+  return path
+
+
+@pytest.fixture(scope='module')
+def bombs(tmp_path_factory):
+  """Hostile files whose reading would take memory: {name: (path, max_bytes or None)}."""
+  d = tmp_path_factory.mktemp('bombs')
+  files = {
+      'zip bomb, declared': (_bomb_ckpt(d / 'declared.ckpt', 32 * MiB), None),      # 128 MiB
+      'zip bomb, pickle declares less': (_bomb_ckpt(d / 'less.ckpt', 32 * MiB, 16), None),
+      'stride-0 tensor': (write_ckpt(d / 'stride0.ckpt', op_lightning(
+          [('w', op_tensor(op_storage('0', 1), 0, (1 << 28, 4), (0, 0)))]), {'0': floats(1)}), None),
+      'memo bomb': (write_ckpt(d / 'memo.ckpt', pickle.PROTO + b'\x02' + pickle.LONG_BINPUT
+                               + struct.pack('<I', 2 ** 31 - 1) + pickle.NONE, raw=True), None),
+      'many objects': (write_ckpt(d / 'objects.ckpt', pickled(
+          pickle.EMPTY_LIST + (pickle.EMPTY_DICT + pickle.APPEND) * 300_000), raw=True), 64 * MiB),
+  }
+  lying = _bomb_ckpt(d / 'lying.ckpt', 32 * MiB, 4)
+  _patch_sizes(lying, 'archive/data/0', 16)     # headers say 16 bytes, the stream inflates to 128 MiB
+  files['zip bomb, headers lie'] = (lying, None)
+  with zipfile.ZipFile(d / 'deflated.npz', 'w', zipfile.ZIP_DEFLATED) as zf:
+    zf.writestr(f'{checkpoint.FORMAT_KEY}.npy', _npy(np.array(json.dumps(
+        {'format_version': 1, 'config': None}))))
+    with zf.open('params/a/kernel.npy', 'w') as f:
+      f.write(_npy_header_bytes('<f4', (32 * MiB,)))
+      for _ in range(32):
+        f.write(bytes(4 * MiB))
+  files['npz zip bomb'] = (d / 'deflated.npz', None)
+  files['npz huge declared shape'] = (write_npz(d / 'shape.npz', {'format_version': 1, 'config': None},
+                                                raw={'params/a/kernel': _npy_header_bytes(
+                                                    '<f4', (1 << 38,)) + bytes(64)}), None)
+  honest = d / 'honest.ckpt'      # the meter's control, read last: 64 MiB read, 64 MiB copied
+  write_ckpt(honest, op_lightning([('w', op_tensor(op_storage('0', 16 * MiB), 0, (16 * MiB,),
+                                                   (1,)))]), {'0': bytes(64 * MiB)})
+  files['control'] = (honest, None)
+  return files
+
+
+def test_hostile_files_are_refused_in_bounded_memory(bombs):
+  """Each file in a fresh process: refused, and the peak RSS grows by less than 48 MiB
+  (the files would take 128 MiB to 1 TB if their sizes were believed)."""
+  script = textwrap.dedent('''
+      import json, resource, sys
+      from xoftr_jax import checkpoint
+      rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+      checkpoint.read_torch_state_dict  # imported
+      base, out = rss(), {}
+      for path, limit in json.loads(sys.argv[1]):
+        try:
+          checkpoint.open_weights(path, limit)
+          out[path] = (False, '', rss() - base)
+        except checkpoint.CheckpointError as e:
+          out[path] = (True, str(e), rss() - base)
+      print(json.dumps(out))
+  ''')
+  arg = json.dumps([(str(p), limit) for p, limit in bombs.values()])
+  proc = subprocess.run([sys.executable, '-c', script, arg], capture_output=True, text=True,
+                        cwd=REPO, timeout=120, env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
+  assert proc.returncode == 0, proc.stderr
+  result = json.loads(proc.stdout.strip().splitlines()[-1])
+  print({name: f'{result[str(p)][2] / MiB:.1f} MiB' for name, (p, _) in bombs.items()})
+  control = result[str(bombs['control'][0])]
+  assert not control[0] and control[2] > 100 * MiB, control     # the meter sees real reads
+  for name, (path, _) in bombs.items():
+    if name == 'control':
+      continue
+    refused, message, grown = result[str(path)]
+    assert refused, f'{name} was loaded'
+    assert grown < 48 * MiB, f'{name}: peak RSS grew by {grown / MiB:.0f} MiB ({message})'
+  messages = {name: result[str(p)][1] for name, (p, _) in bombs.items()}
+  del messages['control']
+  assert 'inflates' in messages['zip bomb, declared']
+  assert 'holds 134,217,728 bytes but the file declares 64' in messages['zip bomb, pickle declares less']
+  assert 'corrupt' in messages['zip bomb, headers lie']          # CRC of the first 16 bytes
+  assert 'limit' in messages['stride-0 tensor']
+  assert 'memo index' in messages['memo bomb']
+  assert 'inflates' in messages['npz zip bomb']
+  assert 'declares 1,099,511,627,776 bytes' in messages['npz huge declared shape']
+
+
+def test_archive_level_refusals(tmp_path):
+  dup = tmp_path / 'dup.ckpt'
+  with zipfile.ZipFile(dup, 'w') as zf:
+    zf.writestr('archive/data.pkl', pickled(op_dict([])))
+    with pytest.warns(UserWarning, match='Duplicate'):
+      zf.writestr('archive/data.pkl', pickled(op_dict([])))
+  with pytest.raises(checkpoint.CheckpointError, match='appears twice'):
+    checkpoint.read_torch_state_dict(dup)
+  two = tmp_path / 'two.ckpt'
+  with zipfile.ZipFile(two, 'w') as zf:
+    zf.writestr('a/data.pkl', pickled(op_dict([])))
+    zf.writestr('b/data.pkl', pickled(op_dict([])))
+  with pytest.raises(checkpoint.CheckpointError, match='one data.pkl'):
+    checkpoint.read_torch_state_dict(two)
+  big_endian = write_ckpt(tmp_path / 'be.ckpt', op_lightning([]), byteorder='big')
+  with pytest.raises(checkpoint.CheckpointError, match='not little-endian'):
+    checkpoint.read_torch_state_dict(big_endian)
+  (tmp_path / 'empty.ckpt').write_bytes(b'')
+  with pytest.raises(checkpoint.CheckpointError, match='not a torch zip archive'):
+    checkpoint.read_torch_state_dict(tmp_path / 'empty.ckpt')
+  (tmp_path / 'junk.ckpt').write_bytes(b'PK\x05\x06' + bytes(18))    # an empty directory
+  with pytest.raises(checkpoint.CheckpointError, match='data.pkl'):
+    checkpoint.read_torch_state_dict(tmp_path / 'junk.ckpt')
+
+
+def test_state_dict_entries_must_be_tensors(tmp_path):
+  for entries, match in (([('w', op_str('x'))], 'not a tensor'), ([], 'no state dict'),
+                         ([('w', op_tensor(op_storage('0', 1), 0, (1,), (1,))),
+                           ('matcher.w', op_tensor(op_storage('0', 1), 0, (1,), (1,)))], 'twice')):
+    path = write_ckpt(tmp_path / 'entries.ckpt', op_lightning(entries), {'0': floats(1)})
+    with pytest.raises(checkpoint.CheckpointError, match=match):
+      checkpoint.read_torch_state_dict(path)
+  path = write_ckpt(tmp_path / 'list.ckpt', pickle.EMPTY_LIST)
+  with pytest.raises(checkpoint.CheckpointError, match='top-level type list'):
+    checkpoint.read_torch_state_dict(path)
+
+
+# --------------------------------------------------------------------------- weights that are not numbers
+
+
+@pytest.fixture(scope='module')
+def small(fixtures_dir):
+  net = model_lib.build(config_utils.load_config('xoftr_small'))
+  return (model_lib.variable_shapes(net),
+          checkpoint.read_torch_state_dict(fixtures_dir / 'xoftr_small_random.ckpt'))
+
+
+@pytest.mark.parametrize('value', [np.nan, np.inf, -np.inf])
+def test_non_finite_weights_are_refused_with_the_key(tmp_path, small, value):
+  template, state = small
+  broken = dict(state)
+  broken['backbone.conv1.weight'] = state['backbone.conv1.weight'].copy()
+  broken['backbone.conv1.weight'].flat[7] = value
+  path = torch_save(tmp_path / 'nan.ckpt', {'state_dict': broken})
+  with pytest.raises(checkpoint.CheckpointError, match=r'backbone\.conv1\.weight holds NaN or inf'):
+    checkpoint.read_weights(path, template)
+
+
+def test_complex_and_bool_weights_are_refused(small):
+  template, state = small
+  for dtype in (np.complex64, np.bool_):
+    broken = dict(state)
+    broken['backbone.conv1.weight'] = state['backbone.conv1.weight'].astype(dtype)
+    with pytest.raises(checkpoint.CheckpointError, match=f'backbone.conv1.weight has dtype'):
+      checkpoint.from_torch_state_dict(broken, template)
+
+
+# --------------------------------------------------------------------------- the project's .npz
+
+
+def _npy_header_bytes(descr: str, shape) -> bytes:
+  header = {'descr': descr, 'fortran_order': False, 'shape': tuple(shape)}
+  import io  # pylint: disable=import-outside-toplevel
+  buf = io.BytesIO()
+  np.lib.format.write_array_header_1_0(buf, header)
+  return buf.getvalue()
+
+
+def _npy(array) -> bytes:
+  import io  # pylint: disable=import-outside-toplevel
+  buf = io.BytesIO()
+  np.lib.format.write_array(buf, np.asarray(array), allow_pickle=False)
+  return buf.getvalue()
+
+
+def write_npz(path, header, arrays=None, raw=None):
+  """An npz with `header` (JSON-encoded unless already a str) and arrays / raw member bytes."""
+  text = header if isinstance(header, str) else json.dumps(header)
+  with zipfile.ZipFile(path, 'w') as zf:
+    zf.writestr(f'{checkpoint.FORMAT_KEY}.npy', _npy(np.array(text)))
+    for key, arr in (arrays or {}).items():
+      zf.writestr(f'{key}.npy', _npy(arr))
+    for key, data in (raw or {}).items():
+      zf.writestr(f'{key}.npy', data)
+  return path
+
+
+_HEADER = {'format_version': 1, 'config': None}
+_W = {'params/a/kernel': np.ones((2, 3), np.float32), 'batch_stats/a/mean': np.zeros(3, np.float32)}
+
+
+def test_npz_control(tmp_path):
+  variables, config = checkpoint.load(write_npz(tmp_path / 'ok.npz', _HEADER, _W))
+  assert config is None and variables['params']['a']['kernel'].shape == (2, 3)
+
+
+@pytest.mark.parametrize('header, arrays, raw, match', [
+    ('{not json', _W, None, 'not JSON'),
+    ('[1, 2]', _W, None, 'JSON list'),
+    ('"text"', _W, None, 'JSON str'),
+    ('[' * 100_000 + ']' * 100_000, _W, None, 'not JSON'),            # nesting past recursion
+    ({'format_version': 1}, _W, None, 'has keys'),
+    ({**_HEADER, 'extra': 1}, _W, None, 'has keys'),
+    ({'format_version': '1', 'config': None}, _W, None, 'format version'),
+    ({'format_version': True, 'config': None}, _W, None, 'format version'),
+    ({'format_version': 2, 'config': None}, _W, None, 'format version'),
+    (_HEADER, {**_W, 'params/a': np.zeros(2, np.float32)}, None, 'conflicting keys'),
+    (_HEADER, {'weights': np.zeros(2, np.float32)}, None, 'not a variable path'),
+    (_HEADER, {'params/a/../b': np.zeros(2, np.float32)}, None, 'not a variable path'),
+    (_HEADER, {'params/a/k': np.zeros(2, np.complex64)}, None, 'dtype complex64'),
+    (_HEADER, {'params/a/k': np.zeros(2, bool)}, None, 'dtype bool'),
+    (_HEADER, {'params/a/k': np.array(['a'])}, None, 'dtype <U1'),
+    (_HEADER, {'params/a/k': np.array([1.0, np.nan], np.float32)}, None, 'params/a/k holds NaN'),
+    (_HEADER, {'params/a/k': np.array([np.inf], np.float64)}, None, 'params/a/k holds NaN'),
+    (_HEADER, None, {'params/a/k': _npy_header_bytes('|O', (2,)) + bytes(16)}, 'dtype object'),
+    (_HEADER, None, {'params/a/k': _npy_header_bytes('<f4', (4,)) + bytes(4)}, 'declares 16'),
+    (_HEADER, None, {'params/a/k': _npy_header_bytes('<f4', (1 << 36,)) + bytes(4)}, 'declares'),
+    (_HEADER, None, {'params/a/k': b'\x93NUMPY\x03\x00' + bytes(16)}, 'format version'),
+    (_HEADER, None, {'params/a/k': b'not an npy file at all'}, 'unreadable .npy header'),
+])
+def test_broken_npz_files_are_refused(tmp_path, header, arrays, raw, match):
+  path = write_npz(tmp_path / 'bad.npz', header, arrays, raw)
+  with pytest.raises(checkpoint.CheckpointError, match=match):
+    checkpoint.load(path)
+
+
+def test_npz_without_header_empty_or_truncated(tmp_path):
+  np.savez(tmp_path / 'plain.npz', a=np.zeros(2))
+  good = write_npz(tmp_path / 'good.npz', _HEADER, _W).read_bytes()
+  (tmp_path / 'empty.npz').write_bytes(b'')
+  (tmp_path / 'half.npz').write_bytes(good[:len(good) // 2])
+  for name, match in (('plain.npz', 'header'), ('empty.npz', 'not a readable'),
+                      ('half.npz', 'not a readable')):
+    with pytest.raises(checkpoint.CheckpointError, match=match):
+      checkpoint.load(tmp_path / name)
+  dup = tmp_path / 'dup.npz'
+  with zipfile.ZipFile(dup, 'w') as zf:
+    zf.writestr(f'{checkpoint.FORMAT_KEY}.npy', _npy(np.array(json.dumps(_HEADER))))
+    zf.writestr('params/a/k.npy', _npy(np.zeros(2, np.float32)))
+    with pytest.warns(UserWarning):
+      zf.writestr('params/a/k.npy', _npy(np.ones(2, np.float32)))
+  with pytest.raises(checkpoint.CheckpointError, match='appears twice'):
+    checkpoint.load(dup)
+
+
+@pytest.mark.parametrize('config, match', [
+    ([1, 2], 'JSON list'),
+    ('xoftr_default', 'JSON str'),
+    ({'model': 5}, "'model' is a group"),
+    ({'data': {'root': '/'}}, "unknown config key 'data'"),
+    ({'model': {'no_such_key': 1}}, "unknown config key 'model.no_such_key'"),
+    ({'preprocess': {'df': 0}}, "'preprocess.df'"),
+    ({'preprocess': {'df': 12}}, "'preprocess.df'"),
+    ({'preprocess': {'resize': 100000}}, "'preprocess.resize'"),
+    ({'preprocess': {'resize': 12000}}, "'preprocess.resize'"),
+    ({'preprocess': {'resize': '640'}}, "'preprocess.resize' must be an integer"),
+    ({'model': {'match_coarse': {'max_matches': 1e6}}}, "'model.match_coarse.max_matches' must be an integer"),
+    ({'model': {'match_coarse': {'max_matches': 10 ** 6}}}, "'model.match_coarse.max_matches'"),
+    ({'model': {'match_coarse': {'max_matches': 0}}}, "'model.match_coarse.max_matches'"),
+    ({'model': {'match_coarse': {'thr': 1.5}}}, "'model.match_coarse.thr'"),
+    ({'model': {'match_coarse': {'thr': float('nan')}}}, "'model.match_coarse.thr'"),
+    ({'model': {'fine': {'thr': -0.1}}}, "'model.fine.thr'"),
+    ({'model': {'match_coarse': {'match_type': 'sinkhorn'}}}, "'model.match_coarse.match_type'"),
+    ({'model': {'fine': {'denser': True}}}, "'model.fine.denser'"),
+    ({'model': {'fine_chunk': -1}}, "'model.fine_chunk'"),
+    ({'model': {'match_coarse': {'row_chunk': -5}}}, "'model.match_coarse.row_chunk'"),
+    ({'model': {'resolution': [4, 2]}}, "'model.resolution'"),
+    ({'model': {'resolution': 'abc'}}, "'model.resolution' must be a list"),
+    ({'model': {'coarse': {'nhead': 7}}}, "'model.coarse.nhead'"),
+    ({'model': {'resnet': {'block_dims': [16, 28]}}}, "'model.resnet.block_dims'"),
+    ({'model': {'coarse': {'d_model': 64}}}, "'model.coarse.d_model' = 64 must equal"),
+    ({'model': {'matmul_dtype': 'float16'}}, "'model.matmul_dtype'"),
+    ({'preprocess': {'pad_square': 1}}, "'preprocess.pad_square' must be True or False"),
+])
+def test_stored_configs_are_validated(tmp_path, config, match):
+  path = write_npz(tmp_path / 'cfg.npz', {'format_version': 1, 'config': config}, _W)
+  with pytest.raises(checkpoint.CheckpointError, match=match) as err:
+    checkpoint.load(path)
+  assert str(path) in str(err.value)
+
+
+def test_stored_denser_false_is_accepted(tmp_path):
+  path = write_npz(tmp_path / 'cfg.npz', {'format_version': 1, 'config': {
+      'model': {'fine': {'denser': False}}}}, _W)
+  assert checkpoint.load(path)[1] == {'model': {'fine': {'denser': False}}}
+
+
+def test_save_refuses_what_load_would_refuse(tmp_path):
+  with pytest.raises(checkpoint.CheckpointError, match='holds NaN'):
+    checkpoint.save(tmp_path / 'nan.npz', {'params': {'a': {'k': np.array([np.nan])}}})
+  config = config_utils.load_config('xoftr_tiny')
+  config.model.match_coarse.thr = 3.0
+  with pytest.raises(ValueError, match='model.match_coarse.thr'):
+    checkpoint.save(tmp_path / 'cfg.npz', {'params': {'a': {'k': np.ones(2)}}}, config)
+  assert not list(tmp_path.iterdir())       # nothing written, no temporary left behind
+
+
+# --------------------------------------------------------------------------- the command lines
+
+
+def _image(path):
+  rng = np.random.default_rng(0)
+  cv2.imwrite(str(path), cv2.GaussianBlur((rng.random((64, 80)) * 255).astype(np.uint8), (5, 5), 1.5))
+  return str(path)
+
+
+@pytest.fixture(scope='module')
+def images(tmp_path_factory):
+  d = tmp_path_factory.mktemp('images')
+  return _image(d / 'a.png'), _image(d / 'b.png')
+
+
+def test_cli_refuses_hostile_weights_in_one_line(tmp_path, images, capsys):
+  """In-process: every hostile weights file gives exit 2 and one `error:` line naming the file."""
+  files = [
+      write_ckpt(tmp_path / 'view.ckpt', op_lightning([('w', op_tensor(op_storage('0', 1), 9,
+                                                                       (4,), (1,)))]), {'0': floats(1)}),
+      write_ckpt(tmp_path / 'build.ckpt', _ATTACKS['counter-method']),
+      write_npz(tmp_path / 'cfg.npz', {'format_version': 1, 'config': {'preprocess': {'df': 0}}}, _W),
+      write_npz(tmp_path / 'list.npz', '[]', _W),
+  ]
+  (tmp_path / 'empty.npz').write_bytes(b'')
+  files.append(tmp_path / 'empty.npz')
+  for path in files:
+    assert cli.main(['match', *images, '--weights', str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith('error: ') and err.count('\n') == 1 and str(path) in err, err
+
+
+@pytest.mark.parametrize('flags, match', [
+    (['--max-matches', '0'], 'argument --max-matches: must be an integer in [1, 65536]'),
+    (['--max-matches', '-1'], 'argument --max-matches'),
+    (['--max-matches', '1e8'], 'argument --max-matches'),
+    (['--max-matches', '100000000'], 'argument --max-matches'),
+    (['--resize', '100000'], 'argument --resize'),
+    (['--coarse-threshold', 'nan'], 'argument --coarse-threshold'),
+    (['--fine-threshold', '1.5'], 'argument --fine-threshold'),
+    (['--output', '{tmp}'], 'is a directory'),
+    (['--output', '{tmp}/missing/m.npz'], 'does not exist'),
+    (['--output', '{image}/m.npz'], 'is not a directory|does not exist'),
+    (['--output', '{image}'], 'is an input file'),
+    (['--plot', '{tmp}/m.xyz'], 'not a picture format'),
+    (['--weights', '{tmp}'], '--weights'),
+    (['--bogus'], 'unrecognized arguments'),
+])
+def test_cli_bad_flags_and_outputs_before_any_work(tmp_path, images, capsys, monkeypatch, flags,
+                                                   match):
+  from xoftr_jax import api  # pylint: disable=import-outside-toplevel
+  monkeypatch.setattr(api.Matcher, 'from_checkpoint',
+                      classmethod(lambda *a, **k: pytest.fail('weights loaded before the check')))
+  flags = [f.format(tmp=tmp_path, image=images[0]) for f in flags]
+  assert cli.main(['match', *images, *flags]) == 2
+  err = capsys.readouterr().err
+  assert err.startswith('error: ') and err.count('\n') == 1 and 'Traceback' not in err
+  import re  # pylint: disable=import-outside-toplevel
+  assert re.search(match if '|' in match else re.escape(match), err), err
+
+
+def test_convert_tool_refuses_cleanly(tmp_path, load_tool, capsys):
+  tool = load_tool('convert_weights')
+  hostile = write_ckpt(tmp_path / 'h.ckpt', _ATTACKS['rebuild-name'])
+  assert tool.main([str(hostile), str(tmp_path / 'o.npz')]) == 2
+  assert tool.main([str(hostile), str(tmp_path)]) == 2                 # not .npz
+  (tmp_path / 'dir.npz').mkdir()
+  assert tool.main([str(hostile), str(tmp_path / 'dir.npz')]) == 2     # a directory
+  assert tool.main([str(hostile), str(tmp_path / 'o.npz'), '--step', '-1']) == 2
+  errors = capsys.readouterr().err.splitlines()
+  assert len(errors) == 4 and all(e.startswith('error: ') for e in errors), errors
+  assert 'h.ckpt' in errors[0] and 'is a directory' in errors[2] and '--step' in errors[3]
+  assert not (tmp_path / 'o.npz').exists()
+
+
+def test_command_lines_fail_in_one_line_without_traceback(tmp_path, images):
+  """The real processes: `python -m xoftr_jax` and train.py (absl's app.run); the convert tool's
+  exit status and stderr are checked in-process above."""
+  hostile = write_ckpt(tmp_path / 'hostile.ckpt', _ATTACKS['array-interface'])
+  (tmp_path / 'afile').write_text('')
+  runs = [
+      [sys.executable, '-m', 'xoftr_jax', 'match', *images, '--weights', str(hostile)],
+      [sys.executable, 'train.py', '--config', 'configs/cpu_smoke.py',
+       '--workdir', str(tmp_path / 'afile')],
+  ]
+  for argv in runs:
+    proc = subprocess.run(argv, capture_output=True, text=True, cwd=REPO, timeout=120,
+                          env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
+    lines = [l for l in proc.stderr.splitlines() if l.strip()]
+    assert proc.returncode == 2, (argv, proc.stderr)
+    assert lines and lines[-1].startswith('error: ') and 'Traceback' not in proc.stderr, proc.stderr
+    assert ('hostile.ckpt' in lines[-1]) or ('afile' in lines[-1]), lines[-1]
