@@ -63,6 +63,36 @@ def test_every_gradient_and_the_global_norm(checks, tag, fixtures_dir):
   assert kinks.passed and kinks.max_rel <= reference.KINK_RTOL
 
 
+def test_reconciliation_visits_every_relu_deepest_first(fixtures_dir):
+  """Every ReLU on the gradient path is a site, visited from the last called: the
+  fine stages' and the 16 coarse-transformer FFN calls (8 layers x 2 images) before
+  the 13 backbone ReLUs; each with the parameter a flip moves exactly."""
+  import jax
+  import json
+  from xoftr_jax import checkpoint, config_utils, objectives, model as model_lib
+  config = config_utils.from_official(json.loads((fixtures_dir / 'small_config.json').read_text()))
+  net = model_lib.build(config)
+  variables = model_lib.variable_shapes(net)
+  with np.load(fixtures_dir / 'train_step.npz') as z:
+    batch = {k: z[k] for k in objectives.MATCHING_KEYS if k in z}
+    batch.update(image0=z['image0'][:, 0], image1=z['image1'][:, 0])
+    injected = {k: z[k] for k in objectives.INJECTABLE}
+  batch = objectives.select_arrays(batch, objectives.MATCHING_KEYS)
+  loss_fn = lambda p, s, b: objectives.matching_loss(p, s, b, None, net, config, injected)
+  _, site_info = reference.make_probe(loss_fn)
+  _, order, modules = site_info(variables['params'], variables['batch_stats'], batch)
+  stages = [reference.site_stage(s) for s in reversed(order)]
+  assert stages.count('coarse transformer') == 16 and stages.count('backbone') == 13
+  assert stages.count('fine matching') == 1 and stages.count('fine process') == 3
+  assert stages.index('backbone') > max(i for i, s in enumerate(stages) if s != 'backbone')
+  deepest = [s for s in reversed(order) if reference.site_stage(s) == 'coarse transformer']
+  assert deepest[0] == 'loftr_coarse/layers_7/mlp_0#1' and deepest[-1] == 'loftr_coarse/layers_0/mlp_0#0'
+  flat = jax.tree_util.tree_flatten_with_path(variables['params'])[0]
+  paths = {tuple(k.key for k in path) for path, _ in flat}
+  for site in order:
+    assert reference._test_parameter(paths, modules[site]) in paths   # pylint: disable=protected-access
+
+
 @pytest.mark.parametrize('tag', ['train', 'pretrain'])
 def test_running_statistics(checks, tag, fixtures_dir):
   stats = _assert_group(checks, f'{tag}/bn_after.', min_count=48)

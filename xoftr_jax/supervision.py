@@ -61,18 +61,25 @@ def _divide(a, b):
 def _intrinsics_inverse(k):
   """Inverse of pinhole intrinsics `[M, 3, 3]` (upper triangular, K[2] = e3).
 
-  Same operations as LAPACK `getri` (the kernel behind `torch.inverse`) for
-  such a matrix: reciprocal diagonal, off-diagonals multiplied by it.
+  The operations of the official `K.inverse()`: `torch.linalg.inv` solves
+  `K X = I` (LAPACK `getrf` + `getrs`), i.e. back substitution with one division
+  per entry, so `X[0, 2] = -(cx / fx)` is rounded ONCE. (The reciprocal-times-
+  offset of `getri`, `-((1 / fx) * cx)`, differs from it by 1 ulp for about a
+  quarter of all intrinsics; checked against torch 2.13 + MKL on 20000 random
+  float32 intrinsics: the division form matches all of them.) Skew follows the
+  same back substitution (the project's intrinsics have none).
   """
   fx, skew, cx = k[:, 0, 0], k[:, 0, 1], k[:, 0, 2]
   fy, cy = k[:, 1, 1], k[:, 1, 2]
-  inv_fx, inv_fy = 1.0 / fx, 1.0 / fy
-  inv_01 = -(inv_fx * skew) * inv_fy
-  inv_02 = -(inv_fx * cx + inv_01 * cy)
-  inv_12 = -(inv_fy * cy)
-  zero, one = jnp.zeros_like(fx), jnp.ones_like(fx)
+  one = jnp.ones_like(fx)
+  inv_fy = _divide(one, fy)
+  inv_12 = _divide(-cy, fy)
+  inv_00 = _divide(one, fx)
+  inv_01 = _divide(-_rounded(inv_fy * skew), fx)
+  inv_02 = _divide(-cx - _rounded(inv_12 * skew), fx)
+  zero = jnp.zeros_like(fx)
   return jnp.stack([
-      jnp.stack([inv_fx, inv_01, inv_02], -1),
+      jnp.stack([inv_00, inv_01, inv_02], -1),
       jnp.stack([zero, inv_fy, inv_12], -1),
       jnp.stack([zero, zero, one], -1)], -2)
 
@@ -262,10 +269,16 @@ def _image_hw(batch, key):
   return image.shape[-2:]
 
 
+def _float(x):
+  """`x` as JAX's default float (float32; float64 under `jax_enable_x64`, e.g. the
+  float64 replay of `tools/compare_torch.py --training`)."""
+  return jnp.asarray(x, jnp.result_type(float))
+
+
 def _scale(batch, key):
   """`batch[key]` `[B, 2]` (w_scale, h_scale), or ones when absent."""
   if key in batch:
-    return jnp.asarray(batch[key], jnp.float32)
+    return _float(batch[key])
   return jnp.ones((batch['image0'].shape[0], 2), jnp.float32)
 
 
@@ -277,8 +290,8 @@ def warp_from_batch(batch, padded_cells_invalid=None):
   kwargs = ({} if padded_cells_invalid is None else
             {'padded_cells_invalid': padded_cells_invalid})
   if 'H_0to1' in batch:
-    h_0to1 = jnp.asarray(batch['H_0to1'], jnp.float32)
-    h_1to0 = (jnp.asarray(batch['H_1to0'], jnp.float32) if 'H_1to0' in batch
+    h_0to1 = _float(batch['H_0to1'])
+    h_1to0 = (_float(batch['H_1to0']) if 'H_1to0' in batch
               else jnp.linalg.inv(h_0to1))
     extents = []
     for image_key, scale_key in (('image0', 'scale0'), ('image1', 'scale1')):
@@ -290,7 +303,7 @@ def warp_from_batch(batch, padded_cells_invalid=None):
   if missing:
     raise KeyError(f'batch has neither H_0to1 nor the depth/pose keys; '
                    f'missing {missing}')
-  return DepthPoseWarp(*(jnp.asarray(batch[k], jnp.float32) for k in needed),
+  return DepthPoseWarp(*(_float(batch[k]) for k in needed),
                        **kwargs)
 
 

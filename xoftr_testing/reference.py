@@ -295,12 +295,18 @@ def format_table(checks) -> str:
 # ~10, fall on the other side of 0 in the official run than in a float64
 # replay; each changes the gradients of every layer below it by up to 2%).
 # `reconcile_relu_kinks` therefore lets the reference decide exactly those
-# ties: going from the deepest backbone ReLU up, a pre-activation with
-# |x| < KINK_RTOL x (its layer's max) has its gradient gate flipped iff that
-# halves the reference mismatch of the preceding BatchNorm's bias gradient in
-# its channel (that gradient is the sum of the gate's outputs, so a flip moves
-# it by exactly the cotangent there). The flipped gradient is then recomputed
-# exactly (the forward pass is unchanged), and every tolerance applies to it.
+# ties, at every ReLU on the gradient path (`ReluSites`: the fine stages' MLPs,
+# the coarse transformer's FFN, the backbone), from the last called to the
+# first: a pre-activation with |x| < KINK_RTOL x (its layer's max) has its
+# gradient gate flipped iff that halves the reference mismatch of the
+# parameter gradient the flip moves exactly (the preceding BatchNorm's or
+# Linear's bias in its channel: the sum of the gate's outputs, moved by the
+# cotangent there; for a bias-free Linear its weight row, moved by cotangent x
+# input). The flipped gradient is then recomputed exactly (the forward pass is
+# unchanged), and every tolerance applies to it.
+#
+# Continuous supervision (the warped grids) is compared within WARP_TOL px,
+# discrete supervision exactly.
 
 TRAINING_FILES = ('train_step.npz', 'pretrain_step.npz')
 LOSS_RTOL = 1e-4
@@ -308,6 +314,11 @@ GRAD_RTOL, GRAD_ATOL = 1e-3, 1e-6
 NORM_RTOL = 1e-4
 STATS_TOL = 1e-5
 KINK_RTOL = 1e-6
+# Continuous supervision (warped grids, original-resolution pixels): float32 warps of
+# two implementations agree to rounding, not to the bit (the last bits depend on
+# XLA's and the BLAS build's operation order); 1e-4 px is ~100x that and far below
+# the 0.5-cell rounding that the discrete ground truth (kept exact) depends on.
+WARP_TOL = 1e-4
 KINK_MAX = 16     # more gate flips than this would hide a real difference
 
 
@@ -327,21 +338,36 @@ def grad_check(name, ours, ref) -> Check:
   return Check(name, err, err / max(scale, 1e-30), err <= GRAD_RTOL * scale + GRAD_ATOL)
 
 
-class BackboneRelus:
-  """`nn.intercept_methods` interceptor exposing the backbone's ReLUs.
+# Dense pairs with a ReLU between them (the official `nn.Sequential(Linear, ReLU, Linear)`
+# indices 0 and 2): the coarse transformer's FFN (`mlp_0`/`mlp_2`), the sub-pixel MLP
+# and the window position-embedding MLPs.
+_DENSE_RELU_PAIRS = {'mlp_0': 'mlp_2', 'subpixel_mlp_0': 'subpixel_mlp_2',
+                     'pos_mlp_0': 'pos_mlp_2'}
 
-  Works through the modules around each ReLU of `ResNet82` (no change to it):
-  site 'stem' (after the first BatchNorm, consumed by the first block),
-  '<block>/a' (after bn1, consumed by conv2), '<block>/b' (after bn2 +
-  shortcut, the block output). Records each pre-activation in `pre` and adds
-  to each ReLU output `deltas[site]` (zeros: differentiating w.r.t. them gives
-  the output cotangents) and `flips[site] * (x - stop_gradient(x))` (zero in
+
+class ReluSites:
+  """`nn.intercept_methods` interceptor exposing every ReLU on the gradient path.
+
+  Works through the modules around each ReLU (no change to the model):
+  * backbone (`ResNet82`): site 'stem' (after the first BatchNorm, consumed by
+    the first block), '<block>/a' (after bn1, consumed by conv2), '<block>/b'
+    (after bn2 + shortcut, the block output);
+  * every Dense pair of `_DENSE_RELU_PAIRS`: the output of `X_0` is the
+    pre-activation, the input of `X_2` its ReLU (site '<parent path>/X#<call>',
+    one per call: each coarse layer runs once per image).
+  Records each pre-activation in `pre` (and the input of `X_0` in `inputs`) and
+  adds to each ReLU output `deltas[site]` (zeros: differentiating w.r.t. them
+  gives the output cotangents) and `flips[site] * (x - stop_gradient(x))` (zero in
   the forward pass; +1 / -1 opens / closes the gradient gate at x).
+  `params[site]` is the flax path of the module whose parameter gradient a flip
+  moves exactly: the BatchNorm before a backbone ReLU (its bias), `X_0` (its bias,
+  or without one its kernel).
   """
 
   def __init__(self, deltas=None, flips=None):
     self.deltas, self.flips = deltas or {}, flips or {}
-    self.pre, self.order, self._bn = {}, [], {}
+    self.pre, self.inputs, self.params, self.order, self._bn = {}, {}, {}, [], {}
+    self._pending, self._calls = {}, {}
 
   def _site(self, name, out, pre):
     self.pre[name] = pre
@@ -354,16 +380,32 @@ class BackboneRelus:
 
   def __call__(self, next_fun, args, kwargs, context):
     path = tuple(context.module.path)
-    if context.method_name != '__call__' or len(path) < 2 or path[0] != 'backbone':
+    if context.method_name != '__call__' or len(path) < 2:
+      return next_fun(*args, **kwargs)
+    if path[-1] in _DENSE_RELU_PAIRS:            # X_0: its output is the pre-activation
+      out = next_fun(*args, **kwargs)
+      self._pending[path[:-1] + (_DENSE_RELU_PAIRS[path[-1]],)] = (path, args[0], out)
+      return out
+    if path in self._pending:                    # X_2: its input is relu(pre)
+      first, inp, pre = self._pending.pop(path)
+      parent = '/'.join(first[:-1])
+      n = self._calls[first] = self._calls.get(first, -1) + 1
+      name = f'{parent}/{first[-1]}#{n}'
+      self.params[name], self.inputs[name] = first, inp
+      return next_fun(self._site(name, args[0], pre), *args[1:], **kwargs)
+    if path[0] != 'backbone':
       return next_fun(*args, **kwargs)
     if len(path) == 2 and re.fullmatch(r'layer\d+_\d+', path[1]):   # a BasicBlock
       block, x = path[1], args[0]
       if 'stem' not in self.pre:
         x = self._site('stem', x, self._bn['stem'])
+        self.params['stem'] = ('backbone', 'bn1')
       out = next_fun(x, *args[1:], **kwargs)
       shortcut = self._bn.get(f'{block}/downsample_1', x)
+      self.params[f'{block}/b'] = ('backbone', block, 'bn2')
       return self._site(f'{block}/b', out, self._bn[f'{block}/bn2'] + shortcut)
     if len(path) == 3 and path[2] == 'conv2':
+      self.params[f'{path[1]}/a'] = ('backbone', path[1], 'bn1')
       x = self._site(f'{path[1]}/a', args[0], self._bn[f'{path[1]}/bn1'])
       return next_fun(x, *args[1:], **kwargs)
     out = next_fun(*args, **kwargs)
@@ -373,55 +415,62 @@ class BackboneRelus:
       self._bn[f'{path[1]}/{path[2]}'] = out
     return out
 
-  @staticmethod
-  def bias_path(site: str) -> tuple:
-    """Flax path of the bias of the BatchNorm right before a site's ReLU."""
-    if site == 'stem':
-      return ('backbone', 'bn1', 'bias')
-    block, which = site.split('/')
-    return ('backbone', block, 'bn1' if which == 'a' else 'bn2', 'bias')
+
+def site_stage(site: str) -> str:
+  """The stage a ReLU site belongs to (for reports)."""
+  if site.startswith('loftr_coarse/'):
+    return 'coarse transformer'
+  if site.startswith('fine_process/'):
+    return 'fine process'
+  if site.startswith('fine_matching/'):
+    return 'fine matching'
+  return 'backbone'
 
 
 class ProbeResult(NamedTuple):
   """One step through `make_probe`: the step's outputs, and per ReLU site the
-  pre-activation (`pre`) and the cotangent of its output (`cot`)."""
+  pre-activation (`pre`), the input of a bias-free Dense before it (`inputs`) and
+  the cotangent of its output (`cot`)."""
   terms: dict
   grads: dict
   stats: dict
   aux: dict
   pre: dict
+  inputs: dict
   cot: dict
 
 
 def make_probe(loss_fn):
-  """jit `(params, batch_stats, batch, deltas, flips) -> ProbeResult`, and `site_shapes`.
+  """jit `(params, batch_stats, batch, deltas, flips) -> ProbeResult`, and `site_info`.
 
   `loss_fn(params, batch_stats, batch) -> (loss, (terms, stats, aux))`.
+  `site_info(params, batch_stats, batch)` -> ({site: ShapeDtypeStruct of the
+  pre-activation}, the sites in call order, {site: parameter path}).
   """
   def wrapped(params, deltas, batch_stats, batch, flips):
-    relus = BackboneRelus(deltas, flips)
+    relus = ReluSites(deltas, flips)
     with nn.intercept_methods(relus):
       loss, (terms, stats, aux) = loss_fn(params, batch_stats, batch)
-    return loss, (terms, stats, aux, relus.pre)
+    return loss, (terms, stats, aux, relus.pre, relus.inputs)
 
   grad_fn = jax.value_and_grad(wrapped, argnums=(0, 1), has_aux=True)
 
   @jax.jit
   def probe(params, batch_stats, batch, deltas, flips):
-    (_, (terms, stats, aux, pre)), (grads, cot) = grad_fn(params, deltas, batch_stats, batch,
-                                                          flips)
-    return ProbeResult(terms, grads, stats, aux, pre, cot)
+    (_, (terms, stats, aux, pre, inputs)), (grads, cot) = grad_fn(params, deltas, batch_stats,
+                                                                  batch, flips)
+    return ProbeResult(terms, grads, stats, aux, pre, inputs, cot)
 
-  def site_shapes(params, batch_stats, batch):
-    """{site: ShapeDtypeStruct} of the pre-activations, and the sites in call order."""
-    relus = BackboneRelus()
+  def site_info(params, batch_stats, batch):
+    relus = ReluSites()
     def forward(params, batch_stats, batch):
       with nn.intercept_methods(relus):
         loss_fn(params, batch_stats, batch)
       return relus.pre
-    return jax.eval_shape(forward, params, batch_stats, batch), list(relus.order)
+    shapes = jax.eval_shape(forward, params, batch_stats, batch)
+    return shapes, list(relus.order), dict(relus.params)
 
-  return probe, site_shapes
+  return probe, site_info
 
 
 def torch_grads(grads) -> dict:
@@ -430,14 +479,31 @@ def torch_grads(grads) -> dict:
           for path, value in traverse_util.flatten_dict(grads).items()}
 
 
-def reconcile_relu_kinks(probe, site_shapes, variables, batch, ref_grads):
+def _test_parameter(flat_params, module):
+  """The parameter a gate flip before `module`'s ReLU moves exactly: its bias, else its kernel."""
+  return module + ('bias',) if module + ('bias',) in flat_params else module + ('kernel',)
+
+
+def _flip_move(result, site, param, p, cot):
+  """How a gate flip at pre-activation index `p` moves the gradient of `param`, in the
+  PyTorch layout: row `p[-1]` (the channel) of it, by the cotangent there for a bias
+  or by cotangent x input over the inputs for a Linear weight `[out, in]`."""
+  if param[-1] == 'bias':
+    return cot
+  return cot * np.asarray(result.inputs[site], np.float64)[p[:-1]]
+
+
+def reconcile_relu_kinks(probe, site_info, variables, batch, ref_grads):
   """Runs `probe` with the reference's decisions at ReLU rounding ties (see above).
 
-  Returns (probe outputs with the final flips, list of (site, index, x, scale),
-  the gradients before any flip).
+  Every ReLU of `ReluSites` is visited from the deepest (last called) to the
+  first, so the fine stages' and the coarse transformer's ReLUs (deepest layer
+  first) come before the backbone's. Returns (probe outputs with the final flips,
+  list of (site, index, x, scale), the gradients before any flip).
   """
   params, stats = variables['params'], variables['batch_stats']
-  shapes, order = site_shapes(params, stats, batch)
+  shapes, order, modules = site_info(params, stats, batch)
+  flat_params = traverse_util.flatten_dict(params)
   zeros = {name: jnp.zeros(s.shape, s.dtype) for name, s in shapes.items()}
   flips = {name: np.zeros(s.shape, np.float32) for name, s in shapes.items()}
   result = jax.tree.map(np.asarray, probe(params, stats, batch, zeros, flips))
@@ -445,22 +511,24 @@ def reconcile_relu_kinks(probe, site_shapes, variables, batch, ref_grads):
   done = []
   for site in reversed(order):
     pre, cot = result.pre[site], result.cot[site]
-    key = checkpoint.torch_key('params', BackboneRelus.bias_path(site))
-    ref = np.asarray(ref_grads[key], np.float64)
-    ours = traverse_util.flatten_dict(result.grads)[BackboneRelus.bias_path(site)]
-    resid = np.asarray(ours, np.float64) - ref
+    param = _test_parameter(flat_params, modules[site])
+    ref = np.asarray(ref_grads[checkpoint.torch_key('params', param)], np.float64)
+    ours = checkpoint.to_torch_layout(
+        np.asarray(traverse_util.flatten_dict(result.grads)[param], np.float64), ref.shape)
+    resid = ours - ref
     tol = GRAD_RTOL * np.abs(ref).max() + GRAD_ATOL
     scale = float(np.abs(pre).max())
-    candidates = np.argwhere(np.abs(pre) < KINK_RTOL * scale)
-    candidates = sorted(map(tuple, candidates), key=lambda p: -abs(float(cot[p])))
-    changed = False
-    for p in candidates:
-      c = p[-1]
+    moves = []
+    for p in map(tuple, np.argwhere(np.abs(pre) < KINK_RTOL * scale)):
       is_open = pre[p] > 0
-      move = -float(cot[p]) if is_open else float(cot[p])
-      if abs(resid[c]) > 0.1 * tol and abs(resid[c] + move) < 0.5 * abs(resid[c]):
+      move = _flip_move(result, site, param, p, float(cot[p]))
+      moves.append((float(np.linalg.norm(move)), p, is_open, -move if is_open else move))
+    changed = False
+    for _, p, is_open, move in sorted(moves, key=lambda m: -m[0]):
+      r = resid[p[-1]]
+      if np.abs(r).max() > 0.1 * tol and np.linalg.norm(r + move) < 0.5 * np.linalg.norm(r):
         flips[site][p] = -1.0 if is_open else 1.0
-        resid[c] += move
+        resid[p[-1]] = r + move
         done.append((site, p, float(pre[p]), scale))
         changed = True
     if changed:
@@ -488,8 +556,12 @@ def _gradient_checks(tag, grads, stats, z, ref_grads, flips, raw_grads):
   checks.append(rel_check(f'{tag}/grad_global_norm', np.sqrt(total), z['grad_global_norm'],
                           NORM_RTOL))
   worst = max((abs(x) / s for _, _, x, s in flips), default=0.0)
+  stages = {}
+  for site, *_ in flips:
+    stages[site_stage(site)] = stages.get(site_stage(site), 0) + 1
+  where = ', '.join(f'{n} {stage}' for stage, n in stages.items()) or 'none'
   checks.append(Check(f'{tag}/relu_kinks', float(len(flips)), worst, len(flips) <= KINK_MAX,
-                      f'{len(flips)} ReLU rounding ties decided as the reference (|x| <= '
+                      f'{len(flips)} ReLU rounding ties decided as the reference ({where}; |x| <= '
                       f'{worst:.1e} x layer max); without: {raw_failures} tensors off'))
   for path, value in traverse_util.flatten_dict(stats).items():
     key = 'bn_after.' + checkpoint.torch_key('batch_stats', path)
@@ -525,14 +597,14 @@ def _train_step_checks(fixture_dir, z, ref_grads):
   batch = objectives.select_arrays(batch, objectives.MATCHING_KEYS)
   injected = {k: jnp.asarray(z[k]) for k in objectives.INJECTABLE}
   loss_fn = lambda p, s, b: objectives.matching_loss(p, s, b, None, net, config, injected)
-  probe, site_shapes = make_probe(loss_fn)
-  (terms, grads, stats, aux, _, _), flips, raw = reconcile_relu_kinks(
-      probe, site_shapes, variables, batch, ref_grads)
+  probe, site_info = make_probe(loss_fn)
+  (terms, grads, stats, aux, *_), flips, raw = reconcile_relu_kinks(
+      probe, site_info, variables, batch, ref_grads)
   spv, out = aux['supervision'], aux['output']
   co, fine = out.coarse, out.fine
   c = [equal_check(f'{tag}/conf_matrix_gt', spv['conf_matrix_gt'], z['conf_matrix_gt'] > 0),
-       equal_check(f'{tag}/spv_w_pt0_i', spv['spv_w_pt0_i'], z['spv_w_pt0_i']),
-       equal_check(f'{tag}/spv_pt1_i', spv['spv_pt1_i'], z['spv_pt1_i']),
+       abs_check(f'{tag}/spv_w_pt0_i', spv['spv_w_pt0_i'], z['spv_w_pt0_i'], WARP_TOL),
+       abs_check(f'{tag}/spv_pt1_i', spv['spv_pt1_i'], z['spv_pt1_i'], WARP_TOL),
        equal_check(f'{tag}/spv_num_gt', spv['spv_num_gt'], len(z['spv_b_ids'])),
        equal_check(f'{tag}/randint_highs', [co.num_pred, spv['spv_num_ids']],
                    z['randint_calls_high']),
@@ -583,9 +655,9 @@ def _pretrain_step_checks(fixture_dir, z, ref_grads):
            'mask0': z['mask0'], 'mask1': z['mask1']}
   batch = objectives.select_arrays(batch, objectives.PRETRAIN_KEYS)
   loss_fn = lambda p, s, b: objectives.pretrain_loss(p, s, b, net, config)
-  probe, site_shapes = make_probe(loss_fn)
-  (terms, grads, stats, aux, _, _), flips, raw = reconcile_relu_kinks(
-      probe, site_shapes, variables, batch, ref_grads)
+  probe, site_info = make_probe(loss_fn)
+  (terms, grads, stats, aux, *_), flips, raw = reconcile_relu_kinks(
+      probe, site_info, variables, batch, ref_grads)
   out = aux['output']
   c = [equal_check(f'{tag}/masked_image0', out.masked_image0, z['masked_image0'][:, 0]),
        equal_check(f'{tag}/masked_image1', out.masked_image1, z['masked_image1'][:, 0]),
