@@ -502,20 +502,37 @@ def bombs(tmp_path_factory):
 
 
 def test_hostile_files_are_refused_in_bounded_memory(bombs):
-  """Each file in a fresh process: refused, and the peak RSS grows by less than 48 MiB
-  (the files would take 128 MiB to 1 TB if their sizes were believed)."""
+  """In a fresh process each file is refused and the peak RSS while reading it (reset before
+  each file through /proc/self/clear_refs) grows by less than 48 MiB; the files would take
+  128 MiB to 1 TB if their sizes were believed, and the honest control's 128 MiB shows."""
   script = textwrap.dedent('''
       import json, resource, sys
       from xoftr_jax import checkpoint
-      rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-      checkpoint.read_torch_state_dict  # imported
-      base, out = rss(), {}
+
+      def status(key):
+        with open('/proc/self/status') as f:
+          return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key))
+
+      def reset_peak():
+        """Peak RSS back to the current RSS (Linux >= 4.0); False where that is not allowed."""
+        try:
+          with open('/proc/self/clear_refs', 'w') as f:
+            f.write('5')
+          return True
+        except OSError:
+          return False
+
+      peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+      out = {}
       for path, limit in json.loads(sys.argv[1]):
+        exact = reset_peak()
+        base = status('VmRSS') if exact else peak()
         try:
           checkpoint.open_weights(path, limit)
-          out[path] = (False, '', rss() - base)
+          refused, message = False, ''
         except checkpoint.CheckpointError as e:
-          out[path] = (True, str(e), rss() - base)
+          refused, message = True, str(e)
+        out[path] = (refused, message, (status('VmHWM') if exact else peak()) - base)
       print(json.dumps(out))
   ''')
   arg = json.dumps([(str(p), limit) for p, limit in bombs.values()])

@@ -14,10 +14,10 @@ what that promises and what it does not):
 * the pickle: its opcodes are scanned before it is unpickled (`_scan_pickle`):
   only the opcodes of plain data, memo indices in order, and an estimate of
   the memory its objects take within a quarter of `max_bytes`. The unpickler
-  resolves five globals only (the storage types, `_rebuild_tensor_v2`,
-  `OrderedDict`, `Counter`; nothing else a Lightning checkpoint needs), each
-  to an opaque object (`_Sealed`) that takes no attributes and refuses BUILD,
-  so a file cannot change any object of this process.
+  resolves only `_rebuild_tensor_v2`, `OrderedDict`, `Counter` (a MultiStepLR's
+  milestones) and the float/int/bool storage types, what a Lightning checkpoint
+  needs; each to an opaque object (`_Sealed`) that takes no attributes and
+  refuses BUILD, so a file cannot change any object of this process.
 * tensors: the storage argument must be a storage from `persistent_load`, whose
   dtype and byte length match its zip member; offset and strides are
   non-negative integers and the tensor's last element lies inside its storage.
