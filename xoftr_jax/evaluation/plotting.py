@@ -34,7 +34,8 @@ def draw_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
   correct = np.asarray(correct, bool)
   colours = np.where(correct[:, None], np.array(GREEN), np.array(RED))
   return visualize.draw_matches(image0, image1, kpts0, kpts1, confidence=correct.astype(float),
-                                colours=colours, text=list(text), max_lines=max_lines)
+                                colours=colours, text=list(text), max_lines=max_lines,
+                                alpha=1.0, legend=False, order='bgr')
 
 
 def _write(path: str | pathlib.Path, image: np.ndarray) -> None:
