@@ -111,3 +111,83 @@ def test_check_example_names_the_problem():
   bad['warp_kind'] = np.int32(0)
   with pytest.raises(ValueError, match=r"misses \['K0', 'K1', 'T_0to1', 'T_1to0'\]"):
     batch.check_example(bad)
+
+
+# ----------------------------------------------------------------------------
+# Thermal input: 16-bit files and normalisation.
+# ----------------------------------------------------------------------------
+def _thermal_frame():
+  """uint16 [40, 50]: a 14-bit-like ramp around 7000 counts with a hot pixel."""
+  frame = (7000 + np.arange(40 * 50).reshape(40, 50) % 1200).astype(np.uint16)
+  frame[3, 4] = 65535
+  return frame
+
+
+@pytest.mark.parametrize('suffix', ['.png', '.tiff'])
+def test_read_thermal_keeps_16_bits(tmp_path, suffix):
+  frame = _thermal_frame()
+  path = tmp_path / f'frame{suffix}'
+  assert cv2.imwrite(str(path), frame)
+  read = io.read_thermal(path)
+  assert read.dtype == np.uint16
+  np.testing.assert_array_equal(read, frame)
+  # What the 8-bit reader makes of the same file: the 16 bits are gone.
+  assert io.read_image(path).dtype == np.uint8
+  unit = io.read_gray_unit(path, 'percentile')
+  assert unit.dtype == np.float32 and unit.shape == frame.shape
+  assert unit.min() == 0 and unit.max() == 1 and len(np.unique(unit)) > 256
+
+
+def test_read_thermal_colour_16_bit_and_8_bit(tmp_path):
+  frame = _thermal_frame()
+  colour = np.stack([frame, frame, frame], -1)
+  assert cv2.imwrite(str(tmp_path / 'c.tiff'), colour)
+  read = io.read_thermal(tmp_path / 'c.tiff')
+  assert read.dtype == np.uint16 and read.shape == frame.shape
+  assert np.abs(read.astype(int) - frame).max() <= 1
+  # 8-bit files read exactly as IMREAD_GRAYSCALE reads them.
+  rgb = np.random.default_rng(0).integers(0, 256, (30, 20, 3), dtype=np.uint8)
+  assert cv2.imwrite(str(tmp_path / 'c8.png'), rgb)
+  np.testing.assert_array_equal(io.read_thermal(tmp_path / 'c8.png'),
+                                io.read_image(tmp_path / 'c8.png'))
+  np.testing.assert_array_equal(io.read_gray_unit(tmp_path / 'c8.png'),
+                                io.read_image(tmp_path / 'c8.png').astype(np.float32) / 255)
+  with pytest.raises(FileNotFoundError, match='nowhere.tiff'):
+    io.read_thermal(tmp_path / 'nowhere.tiff')
+  (tmp_path / 'junk.png').write_bytes(b'not an image')
+  with pytest.raises(ValueError, match='junk.png'):
+    io.read_thermal(tmp_path / 'junk.png')
+
+
+def test_normalize_thermal_methods():
+  frame = _thermal_frame()
+  minmax = io.normalize_thermal(frame)
+  assert minmax.dtype == np.uint8 and minmax.min() == 0 and minmax[3, 4] == 255
+  assert minmax[frame < 65535].max() < 20   # the hot pixel squeezes everything else
+  robust = io.normalize_thermal(frame, 'percentile')
+  lo, hi = np.percentile(frame, [1, 99])
+  expected = np.round(np.clip((frame - lo) / (hi - lo), 0, 1) * 255).astype(np.uint8)
+  np.testing.assert_array_equal(robust, expected)
+  assert robust[frame < 65535].max() == 255
+  fixed = io.normalize_thermal(frame, 'fixed', 7000, 8200, dtype=np.float32)
+  assert fixed.dtype == np.float32
+  np.testing.assert_allclose(fixed[0, :3], (frame[0, :3] - 7000) / 1200, atol=1e-6)
+  assert fixed[3, 4] == 1.0 and fixed.min() == 0.0
+  # Float frames (temperatures), NaN pixels and constant frames.
+  celsius = np.array([[20.0, np.nan], [30.0, 25.0]])
+  np.testing.assert_allclose(io.normalize_thermal(celsius, dtype=float), [[0, 0], [1, 0.5]])
+  assert not io.normalize_thermal(np.full((4, 4), 7000, np.uint16)).any()
+
+
+@pytest.mark.parametrize('kwargs,message', [
+    ({'method': 'log'}, 'method must be one of'),
+    ({'method': 'minmax', 'low': 0}, 'pass no low / high'),
+    ({'method': 'percentile', 'low': 50, 'high': 10}, 'percentiles'),
+    ({'method': 'fixed', 'low': 10}, 'needs finite low < high'),
+    ({'dtype': np.int16}, 'dtype must be'),
+])
+def test_normalize_thermal_rejects_bad_settings(kwargs, message):
+  with pytest.raises(ValueError, match=message):
+    io.normalize_thermal(_thermal_frame(), **kwargs)
+  with pytest.raises(ValueError, match='non-empty'):
+    io.normalize_thermal(np.zeros((0, 3), np.uint16))

@@ -96,3 +96,89 @@ def pair_fields(fields0: dict[str, np.ndarray], fields1: dict[str, np.ndarray]) 
   out = {name(k, 0): v for k, v in fields0.items()}
   out.update({name(k, 1): v for k, v in fields1.items()})
   return out
+
+
+# ----------------------------------------------------------------------------
+# Thermal input: 14/16-bit (or float) radiometric frames.
+# ----------------------------------------------------------------------------
+THERMAL_METHODS = ('minmax', 'percentile', 'fixed')
+
+
+def read_thermal(path: str | os.PathLike) -> np.ndarray:
+  """Reads `path` in gray at its native depth: uint8, uint16 or float32 `[H, W]`.
+
+  `cv2.IMREAD_ANYDEPTH` (no colour flag): a 16-bit PNG or TIFF stays 16-bit
+  (`IMREAD_GRAYSCALE`, what `read_image` and the official loaders use, drops it
+  to 8 bits), a float TIFF stays float; colour files are converted to gray by
+  OpenCV as `IMREAD_GRAYSCALE` does, and an 8-bit file reads exactly as there.
+  Feed the result to `normalize_thermal` for a uint8 or [0, 1] image.
+  """
+  name = os.fspath(path)
+  if not os.path.isfile(name):
+    raise FileNotFoundError(f'cannot read image {name!r} (missing)')
+  image = cv2.imread(name, cv2.IMREAD_ANYDEPTH)
+  if image is None:
+    raise ValueError(f'image {name!r} could not be read (not an image format OpenCV knows)')
+  if image.ndim == 3:   # OpenCV builds that keep the channels of some TIFFs
+    image = cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2GRAY)
+  return image
+
+
+def normalize_thermal(array: np.ndarray, method: str = 'minmax', low: float | None = None,
+                      high: float | None = None, dtype=np.uint8) -> np.ndarray:
+  """Maps a thermal frame (any integer or float dtype) linearly onto 8 bits or [0, 1].
+
+  `[low, high]` goes to `[0, 255]` (dtype uint8, rounded) or `[0, 1]` (a float
+  dtype), values outside are clipped; NaN / inf pixels are ignored for the
+  range and map to 0. The range per `method`:
+
+  * `'minmax'`: the frame's own minimum and maximum (`low` / `high` not allowed);
+  * `'percentile'`: percentiles `low` and `high` of the frame (default 1 and 99),
+    robust to a few hot or dead pixels;
+  * `'fixed'`: `low` and `high` in the frame's raw units (required), e.g. the
+    camera's counts for a scene's temperature span, so every frame of a
+    sequence gets the same mapping.
+
+  A constant frame (high == low) maps to 0 everywhere.
+  """
+  if method not in THERMAL_METHODS:
+    raise ValueError(f'method must be one of {THERMAL_METHODS}, got {method!r}')
+  arr = np.asarray(array)
+  if arr.size == 0 or arr.dtype.kind not in 'uif':
+    raise ValueError(f'array must be a non-empty integer or float image, got {arr.dtype} '
+                     f'{arr.shape}')
+  dtype = np.dtype(dtype)
+  if dtype != np.uint8 and dtype.kind != 'f':
+    raise ValueError(f'dtype must be uint8 or a float dtype, got {dtype}')
+  values = arr.astype(np.float64)
+  finite = np.isfinite(values)
+  valid = values[finite]
+  if method == 'minmax':
+    if low is not None or high is not None:
+      raise ValueError("method='minmax' takes its range from the frame: pass no low / high")
+    lo, hi = (float(valid.min()), float(valid.max())) if valid.size else (0.0, 0.0)
+  elif method == 'percentile':
+    p_lo, p_hi = 1.0 if low is None else float(low), 99.0 if high is None else float(high)
+    if not 0 <= p_lo < p_hi <= 100:
+      raise ValueError(f'percentiles must satisfy 0 <= low < high <= 100, got {p_lo}, {p_hi}')
+    lo, hi = ((float(v) for v in np.percentile(valid, [p_lo, p_hi])) if valid.size
+              else (0.0, 0.0))
+  else:
+    if low is None or high is None or not np.isfinite([low, high]).all() or not low < high:
+      raise ValueError(f"method='fixed' needs finite low < high, got {low}, {high}")
+    lo, hi = float(low), float(high)
+  unit = np.clip((values - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.zeros_like(values)
+  unit[~finite] = 0.0
+  if dtype == np.uint8:
+    return np.round(unit * 255.0).astype(np.uint8)
+  return unit.astype(dtype)
+
+
+def read_gray_unit(path: str | os.PathLike, method: str = 'minmax', low: float | None = None,
+                   high: float | None = None) -> np.ndarray:
+  """float32 gray `[H, W]` in [0, 1] from any file: 8-bit as `u8 / 255` (what reading
+  with `IMREAD_GRAYSCALE` gives), 16-bit or float files through `normalize_thermal`."""
+  image = read_thermal(path)
+  if image.dtype == np.uint8:
+    return image.astype(np.float32) / 255.0
+  return normalize_thermal(image, method, low, high, dtype=np.float32)
