@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from xoftr_jax import checkpoint, config_utils, export, model as model_lib
+from xoftr_jax import checkpoint, config_utils, export, model as model_lib, runtime
 
 SHAPE = (128, 160)   # a crop of the same-size fixture pair
 
@@ -40,7 +40,7 @@ def _assert_same(out, ref):
 
 def test_round_trip(setup):
   path, image0, image1, ref = setup
-  match = export.load(path, compiler_options=model_lib.compiler_options())
+  match = export.load(path, compiler_options=runtime.compiler_options())
   assert match.meta['shape0'] == list(SHAPE) and match.meta['max_matches'] == 256
   _assert_same(jax.tree.map(np.asarray, match(image0, image1)), ref)
 

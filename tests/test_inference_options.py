@@ -7,6 +7,7 @@ tests check against the official model.
 import json
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -233,3 +234,30 @@ def test_matcher_buckets_a_stream_of_sizes(fixtures_dir):
   with pytest.raises(ValueError, match='multiple of preprocess.df'):
     config.preprocess.bucket = 100
     api.Matcher(variables, config)
+
+
+def test_capturing_intermediates_keeps_the_program(small_config):
+  """mutable=['intermediates'] traces the configured (streaming, chunked) path, not the
+  dense one: the same loops and the same primitives, plus the sown outputs."""
+  cfg = small_config.copy_and_resolve_references()
+  cfg.model.match_coarse.row_chunk = 16
+  cfg.model.fine_chunk = 8
+  net = model_lib.build(cfg)
+  variables = model_lib.variable_shapes(net)
+  img = jax.ShapeDtypeStruct((1, 64, 64, 1), jnp.float32)
+
+  def primitives(**kwargs):
+    jaxpr = jax.make_jaxpr(lambda v, a, b: net.apply(v, a, b, max_matches=32, **kwargs))(
+        variables, img, img)
+    names = []
+    def walk(j):
+      for eqn in j.eqns:
+        names.append(eqn.primitive.name)
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+          walk(sub)
+    walk(jaxpr.jaxpr)
+    return names
+
+  plain, captured = primitives(), primitives(mutable=['intermediates'])
+  assert 'scan' in plain and 'while' in plain          # the streaming and chunked paths
+  assert sorted(plain) == sorted(captured)

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xoftr_jax import model as model_lib
+from xoftr_jax import runtime
 
 
 def conv(x, w, dtype):
@@ -67,7 +67,7 @@ def main(argv=None) -> None:
   rng = np.random.default_rng(0)
   x = jnp.asarray(rng.standard_normal((1, h, w, c)), jnp.float32)
   kernel = jnp.asarray(rng.standard_normal((3, 3, c, c)) * 0.05, jnp.float32)
-  model_options = model_lib.compiler_options()
+  model_options = runtime.compiler_options()
   rows = [
       ('conv fp32, model options', lambda a, b: conv(a, b, jnp.float32), model_options),
       ('conv fp32, XLA defaults', lambda a, b: conv(a, b, jnp.float32), {}),

@@ -135,7 +135,7 @@ def stage_profile(net, variables, img0, img1, slots, runs, options) -> list:
 def measure(args, h, w) -> dict:
   import jax
   import numpy as np
-  from xoftr_jax import checkpoint, config_utils, model as model_lib
+  from xoftr_jax import checkpoint, config_utils, model as model_lib, runtime
 
   config = config_utils.apply_overrides(config_utils.load_config(args.config),
                                         dict(map(config_utils.parse_override, args.set)))
@@ -144,12 +144,12 @@ def measure(args, h, w) -> dict:
   variables = (checkpoint.read_weights(args.weights, model_lib.variable_shapes(net)) if args.weights
                else model_lib.init_variables(net, jax.random.PRNGKey(0)))
   img0, img1 = load_inputs(h, w, args.batch, args.random)
-  options = model_lib.compiler_options()
+  options = runtime.compiler_options()
   fwd = jax.jit(net.apply, compiler_options=options)
   t0 = time.perf_counter()
   compiled = fwd.lower(variables, img0, img1).compile()
   compile_s = time.perf_counter() - t0
-  model_lib.release_compile_memory()
+  runtime.release_compile_memory()
   out = jax.tree.map(np.asarray, compiled(variables, img0, img1))
   walls, cpus = _timed(lambda: jax.block_until_ready(compiled(variables, img0, img1)), args.warmup,
                        args.runs)

@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from xoftr_jax.indexing import cell_to_xy, nonzero_at  # noqa: F401 (cm.cell_to_xy: the cell grid)
 from xoftr_jax.layers import dense
-from xoftr_jax.supervision import gt_match_ids
 
 INF = 1e9
 
@@ -186,11 +186,6 @@ def keep_top_k(i_ids, j_ids, valid, conf, k: int) -> CoarseMatches:
                        jnp.maximum(num - k, 0))
 
 
-def cell_to_xy(ids: jax.Array, width: int) -> jax.Array:
-  """Flat cell index `[...]` -> (x, y) `[..., 2]` float32."""
-  return jnp.stack([ids % width, ids // width], axis=-1).astype(jnp.float32)
-
-
 class CoarseMatching(nn.Module):
   """`final_proj` + scaled dual-softmax similarity; selection helpers above."""
   d_model: int
@@ -334,8 +329,8 @@ def sample_training_matches(selection, conf_0_to_1, conf_1_to_0, conf_matrix_gt,
   is_pred = slot < n_keep
   valid = slot < jnp.minimum(n_keep + n_gt, num_slots)
   is_gt = valid & ~is_pred
-  pred_ids = gt_match_ids(selection, pred_k)
-  gt_ids = gt_match_ids(conf_matrix_gt, gt_k)
+  pred_ids = nonzero_at(selection, pred_k)
+  gt_ids = nonzero_at(conf_matrix_gt, gt_k)
   b_ids, i_ids, j_ids = (jnp.where(is_pred, p, jnp.where(is_gt, g, 0)).astype(jnp.int32)
                          for p, g in zip(pred_ids, gt_ids))
   conf = jnp.maximum(conf_0_to_1[b_ids, i_ids, j_ids], conf_1_to_0[b_ids, i_ids, j_ids])

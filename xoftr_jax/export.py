@@ -81,7 +81,7 @@ def load(path, compiler_options: Optional[dict] = None) -> Callable[[jax.Array, 
   """The saved matcher as a jitted function `(image0, image1) -> dict of arrays`.
 
   compiler_options: XLA options for compiling it here, e.g. on CPU those of
-  `xoftr_jax.model.compiler_options()` (Eigen convolutions: faster).
+  `xoftr_jax.runtime.compiler_options()` (Eigen convolutions: faster).
   """
   path = pathlib.Path(path)
   if not path.is_file():

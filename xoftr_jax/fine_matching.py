@@ -1,9 +1,11 @@
-"""Stage 5: fine matching in the 5x5 windows at 1/2 and sub-pixel refinement."""
+"""Stage 5: fine matching in the 5x5 windows at 1/2 and sub-pixel refinement, and the
+final keypoints (window position + refinement, in input pixels times `scale`)."""
 import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
 
+from xoftr_jax.indexing import cell_to_xy
 from xoftr_jax.layers import dense
 
 
@@ -130,3 +132,40 @@ class FineSubMatching(nn.Module):
     grid = lambda t: jnp.stack([t % self.window, t // self.window], -1).astype(jnp.float32)
     return FineMatches(conf, token0, token1, best_conf, keep,
                        grid(token0) + sub[:, :2], grid(token1) + sub[:, 2:], raw)
+
+
+# ------------------------------------------------------------------ keypoints
+#
+# As the official code, the ratios of image0 serve both images:
+# `ratios = (fine / coarse, input / fine)` of image0, e.g. (4, 2.0).
+
+
+def resolution_ratios(image_height: int, coarse_height: int, fine_height: int):
+  """`(fine per coarse cell, input pixels per fine pixel)` of image0 (official `hw0_*`)."""
+  return fine_height // coarse_height, image_height / fine_height
+
+
+def keypoints(offset: jax.Array, cell_ids: jax.Array, coarse_width: int, ratios, window: int,
+              scale: jax.Array) -> jax.Array:
+  """Inference keypoints `[B, K, 2]`: `(offset + xy(cell) * f/c - window // 2) * i/f * scale`.
+
+  offset `[B, K, 2]`: `FineMatches.offset0/1` (window position + refinement, 1/2
+  pixels); cell_ids `[B, K]`; scale `[B, 1, 2]` (w, h) factors.
+  """
+  scale_f_c, scale_i_f = ratios
+  return (offset + cell_to_xy(cell_ids, coarse_width) * scale_f_c - window // 2) * scale_i_f * scale
+
+
+def train_keypoints(tokens: jax.Array, subpixel: jax.Array, cell_ids: jax.Array,
+                    coarse_width: int, ratios, window: int, scale: jax.Array) -> jax.Array:
+  """The official differentiable `mkpts*_f_train` `[M', WW, 2]`, in its operation order:
+  integer window position, + sub-pixel refinement, x (input / fine ratio) x scale[b].
+
+  tokens `[M' or 1, WW]` window token of each match slot; subpixel `[M', WW, 2]`;
+  cell_ids `[M']`; scale `[M', 2]` (w, h) of each slot's pair.
+  """
+  scale_f_c, scale_i_f = ratios
+  token_xy = jnp.stack([tokens % window, tokens // window], -1).astype(jnp.float32)
+  xy = cell_to_xy(cell_ids, coarse_width)
+  return ((token_xy + xy[:, None] * scale_f_c - window // 2) + subpixel) * (
+      scale_i_f * scale)[:, None]

@@ -21,7 +21,7 @@ process works per window, so the extra slots change nothing but cost.
 from __future__ import annotations
 
 import functools
-from typing import Any, Optional
+from typing import Optional
 
 import flax.linen as nn
 import flax.struct
@@ -30,10 +30,7 @@ import jax.numpy as jnp
 import ml_collections
 
 from xoftr_jax import checkpoint
-from xoftr_jax.backbone import ResNet82
-from xoftr_jax.coarse_transformer import LocalFeatureTransformer
-from xoftr_jax.fine_process import FineProcess
-from xoftr_jax.position_encoding import sine_position_encoding
+from xoftr_jax.model import SharedStages
 
 
 @flax.struct.dataclass
@@ -78,19 +75,18 @@ def _masked_region(mae_mask, patch_scale: int, mask, mask_scale: int, shape):
   return region
 
 
-class XoFTRPretrain(nn.Module):
-  """XoFTR_Pretrain; `config` is the `config.model` node (uses `pretrain_patch_size`)."""
-  config: Any
+class XoFTRPretrain(SharedStages):
+  """XoFTR_Pretrain; `config` is the `config.model` node (uses `pretrain_patch_size`).
+
+  The backbone, coarse transformer (with its position encoding, `transform`) and
+  fine process are XoFTR's (`model.SharedStages`); this adds the mask tokens and
+  `out_proj`.
+  """
 
   def setup(self):
+    super().setup()
     c = self.config
     d0, d1, d2 = c.resnet.block_dims
-    self.backbone = ResNet82(c.resnet.initial_dim, tuple(c.resnet.block_dims))
-    self.loftr_coarse = LocalFeatureTransformer(c.coarse.d_model, c.coarse.nhead,
-                                                tuple(c.coarse.layer_names), c.coarse.attention)
-    self.fine_process = FineProcess(tuple(c.resnet.block_dims), c.fine_window_size,
-                                    c.medium_window_size, c.fine.nhead_fine_level,
-                                    c.fine.nhead_medium_level, c.fine.mlp_hidden_dim_coef)
     init = nn.initializers.normal(0.02)
     self.mask_token_f = self.param('mask_token_f', init, (d0,))
     self.mask_token_m = self.param('mask_token_m', init, (d1,))
@@ -140,13 +136,10 @@ class XoFTRPretrain(nn.Module):
         masked.append(tuple(out))
       (fc0, fm0, ff0), (fc1, fm1, ff1) = masked
 
-      d = c.coarse.d_model
-      flat = lambda f: (f + sine_position_encoding(d, f.shape[1], f.shape[2])).reshape(b, -1, d)
       ones = lambda f: jnp.ones(f.shape[:3], bool)
       m0 = (ones(fc0) if mask0 is None else mask0.astype(bool)).reshape(b, -1)
       m1 = (ones(fc1) if mask1 is None else mask1.astype(bool)).reshape(b, -1)
-      t0, t1 = self.loftr_coarse(flat(fc0), flat(fc1), m0.astype(jnp.float32),
-                                 m1.astype(jnp.float32))
+      t0, t1 = self.transform(fc0, fc1, m0, m1)
 
       in0, in1 = (r.reshape(-1) == 1 for r in regions_c)
       num_cells = fc0.shape[1] * fc0.shape[2]

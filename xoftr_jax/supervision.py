@@ -25,6 +25,8 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from xoftr_jax import indexing
+
 
 def _rounded(x):
   """`x`, materialised so that XLA cannot contract it into an FMA.
@@ -388,24 +390,10 @@ def gt_match_ids(conf_matrix_gt, k):
 
   The list is in row-major `(b, i, j)` order. `k` is clipped to the list; with
   no positive the official list is the single fallback `(0, 0, 0)`, which is
-  returned for every k. Found by cumulative counts + search, no `nonzero`.
+  returned for every k. Found by cumulative counts + search, no `nonzero`
+  (`indexing.nonzero_at`, which the coarse sampling uses too).
   """
-  n, num_l, num_s = conf_matrix_gt.shape
-  rows = conf_matrix_gt.reshape(n * num_l, num_s)
-  row_ends = jnp.cumsum(jnp.sum(rows, -1, dtype=jnp.int32))        # [B*L]
-  num_gt = row_ends[-1]
-  k = jnp.clip(k, 0, jnp.maximum(num_gt - 1, 0)).astype(jnp.int32)
-  row = jnp.searchsorted(row_ends, k, side='right')                # [K]
-  row = jnp.minimum(row, n * num_l - 1)
-  rank = k - (row_ends[row] - jnp.sum(rows[row], -1, dtype=jnp.int32))
-  # j: the position of the (rank + 1)-th True in the row.
-  col_counts = jnp.cumsum(rows[row], -1, dtype=jnp.int32)          # [K, S]
-  col = jnp.sum(col_counts <= rank[:, None], -1, dtype=jnp.int32)
-  has_gt = num_gt > 0
-  b_ids = jnp.where(has_gt, row // num_l, 0)
-  i_ids = jnp.where(has_gt, row % num_l, 0)
-  j_ids = jnp.where(has_gt, col, 0)
-  return b_ids, i_ids, j_ids
+  return indexing.nonzero_at(conf_matrix_gt, k)
 
 
 def compute_supervision_fine(batch, config, b_ids, i_ids, j_ids, valid=None,

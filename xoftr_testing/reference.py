@@ -100,6 +100,11 @@ class InferenceRunner:
       cfg.model.fine.thr = float(fine_thr)
     if border_rm is not None:
       cfg.model.match_coarse.border_rm = int(border_rm)
+    # The dense program: the only one whose every stage can be captured (the
+    # streaming similarity never holds the matrix; the fine stage's per-window
+    # intermediates are not kept inside its chunk loop). Capturing does not switch it.
+    cfg.model.match_coarse.row_chunk = 0
+    cfg.model.fine_chunk = 0
     # Enough slots for every possible candidate (L + S), so nothing overflows.
     k = (image0.shape[2] * image0.shape[3] + image1.shape[2] * image1.shape[3]) // 64
     key = (cfg.to_json(), k)
