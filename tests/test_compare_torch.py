@@ -32,3 +32,17 @@ def test_variant_specs(tool):
   assert tool.parse_overrides('float32') == ('float32', {})
   with pytest.raises(ValueError, match='key=value'):
     tool.parse_overrides('x:model.fine_chunk')
+
+
+def test_training_agreement_per_tensor(tool):
+  rng = np.random.default_rng(0)
+  w = rng.normal(size=(4, 3))                                   # a Linear weight [out, in]
+  ref = {'train/grad/a.weight': w, 'train/grad/t.temperature': np.zeros(1),
+         'train/loss': 2.0, 'train/b_ids': np.arange(3), 'pretrain/grad/a.weight': w}
+  ours = {'train/grad/a.weight': w.T * (1 + 1e-8), 'train/loss': 2.0 + 1e-7,
+          'train/b_ids': np.arange(3), 'pretrain/grad/a.weight': w.T + 1e-3}
+  rows = {r['name']: r for r in tool.training_agreement(ours, ref, rtol=1e-6)}
+  assert rows['train/grad/a.weight']['passed'] and rows['train/grad/a.weight']['rel'] < 1e-7
+  assert rows['train/grad/t.temperature']['passed']             # not created here, zero there
+  assert rows['train/loss']['passed'] and rows['train/b_ids']['passed']
+  assert not rows['pretrain/grad/a.weight']['passed']           # 1e-3 absolute on O(1) values

@@ -29,6 +29,20 @@ coarse and final match sets are compared by identity (b, i, j) and
 differences (px, Euclidean, max over both images) and confidence
 differences over the common final matches; pairs whose coarse candidates
 overflowed `max_matches` are listed.
+
+Training (`--training`): one training step and one MIM step replayed side by side,
+by default in float64 (the official model `.to(torch.float64)` and its inputs; the
+port with `jax_enable_x64` and every parameter and float input cast), from the
+inputs, weights and recorded random draws of a fixture directory (`--fixtures`:
+`train_step.npz`, `pretrain_step.npz`, the two small checkpoints; any directory of
+that format, nothing is hard-coded). Per gradient tensor it reports
+`max|d| / max|ref|` (PyTorch names and layouts; target `--training-rtol`, 1e-6),
+the loss terms, the coarse ground truth and the fine-stage windows, and exits 1
+on any miss. In float64 no ReLU input is within rounding of 0, so no
+reconciliation is involved: this checks the backward pass itself.
+
+    python tools/compare_torch.py --training --official /tmp/xoftr_official \
+        --torch-python /tmp/torchvenv/bin/python [--fixtures DIR]
 """
 from __future__ import annotations
 
@@ -43,9 +57,10 @@ import tempfile
 import time
 
 import numpy as np
-import tqdm
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+  sys.path.insert(0, str(REPO))   # xoftr_testing (the parity harness; not installed)
 SHARED = REPO.parent / 'shared'
 FIXTURE_INPUTS = ('infer_same_size.npz', 'infer_diff_size.npz', 'infer_batch_mask.npz')
 
@@ -100,14 +115,14 @@ def _rss_mib() -> float:
 def jax_worker(job: dict) -> dict:
   import jax
   import jax.numpy as jnp
-  from xoftr_jax import checkpoint, config_utils, model as model_lib
+  from xoftr_jax import checkpoint, config_utils, model as model_lib, runtime
 
   config = config_utils.apply_overrides(config_utils.load_config(job['config']), job['overrides'])
   net = model_lib.build(config)
   variables = checkpoint.read_weights(job['weights'], model_lib.variable_shapes(net))
   rss_loaded = _rss_mib()
   fwd = jax.jit(lambda v, a, b, m0, m1: net.apply(v, a, b, m0, m1),
-                compiler_options={} if job['plain_xla'] else model_lib.compiler_options())
+                compiler_options={} if job['plain_xla'] else runtime.compiler_options())
   compiled = {}
 
   def run(pair):
@@ -118,7 +133,7 @@ def jax_worker(job: dict) -> dict:
     if key not in compiled:
       t0 = time.perf_counter()
       compiled[key] = (fwd.lower(variables, *args).compile(), time.perf_counter() - t0)
-      model_lib.release_compile_memory()   # as the API does
+      runtime.release_compile_memory()   # as the API does
     fn = compiled[key][0]
     return (lambda: jax.block_until_ready(fn(variables, *args))), compiled[key][1]
 
@@ -198,6 +213,8 @@ def torch_worker(job: dict) -> dict:
 
 def worker_main(kind: str, job_path: str, out_path: str) -> int:
   job = json.loads(pathlib.Path(job_path).read_text())
+  if kind == 'training':
+    return training_torch_worker(job, out_path)
   with np.load(job['pairs_npz']) as z:
     pairs = []
     for n, name in enumerate(job['pair_names']):
@@ -261,6 +278,297 @@ def summarize(ours_pairs, ref_pairs) -> dict:
   return tot
 
 
+# ----------------------------------------------------------------------------- training replay
+
+MATCHING_INPUTS = ('image0', 'image1', 'mask0', 'mask1', 'scale0', 'scale1', 'depth0', 'depth1',
+                   'K0', 'K1', 'T_0to1', 'T_1to0')
+PRETRAIN_INPUTS = ('image0', 'image1', 'image0_norm', 'image1_norm', 'mask0', 'mask1',
+                   'mae_mask0', 'mae_mask1')
+TRAINING_RTOL = 1e-6      # per-tensor max|d| / max|ref| of the float64 replay
+
+
+def _official_import(official: str):
+  if official not in sys.path:
+    sys.path.insert(0, official)
+
+
+def _torch_inputs(arrays: dict, keys, dtype):
+  """Fixture arrays -> torch tensors (floats in `dtype`, bools and ints as they are)."""
+  import torch
+  out = {}
+  for k in keys:
+    if k in arrays:
+      t = torch.from_numpy(np.ascontiguousarray(arrays[k]))
+      out[k] = t.to(dtype) if t.is_floating_point() else t
+  return out
+
+
+def _supervision_config(config: dict) -> dict:
+  """The upper-case yacs keys the official supervision reads."""
+  x = config['xoftr']
+  return {'XOFTR': {'RESOLUTION': list(x['resolution']), 'FINE_WINDOW_SIZE': x['fine_window_size']}}
+
+
+def official_matching_step(official: str, config: dict, state_dict: dict, arrays: dict, dtype,
+                           draws=None):
+  """One official training step: `PL_XoFTR._trainval_inference`, then `loss.backward()`.
+
+  config: the lower-cased full config (`small_config.json`); state_dict: the
+  checkpoint's; arrays: fixture-format inputs (NCHW images, coarse masks, depth,
+  intrinsics, poses, scales); dtype: torch dtype of the model and the float inputs.
+  draws: `[(high, indices), ...]` replacing the `torch.randint` calls of the coarse
+  sampling in order (each `high` is checked); None: torch's own draws.
+  Returns (data dict after the step, {parameter name: grad as numpy}, [(high, draw)]).
+  """
+  import torch
+  _official_import(official)
+  from src.losses.xoftr_loss import XoFTRLoss           # the official code
+  from src.xoftr import XoFTR
+  from src.xoftr.utils.supervision import compute_supervision_coarse, compute_supervision_fine
+  model = XoFTR(config['xoftr'])
+  model.load_state_dict(dict(state_dict))
+  model.to(dtype).train()
+  loss_fn = XoFTRLoss(config)
+  data = _torch_inputs(arrays, MATCHING_INPUTS, dtype)
+  data.update(dataset_name=['MegaDepth'], pair_names=[('a', 'b')] * data['image0'].shape[0])
+  spv_cfg = _supervision_config(config)
+  compute_supervision_coarse(data, spv_cfg)
+  recorded, queue, randint = [], list(draws or []), torch.randint
+
+  def replay(high, size, **kwargs):
+    if draws is None:
+      out = randint(high, size, **kwargs)
+    else:
+      want_high, idx = queue.pop(0)
+      if int(want_high) != int(high):
+        raise RuntimeError(f'torch.randint(high={high}) where the recorded draw has high={want_high}')
+      out = torch.as_tensor(np.asarray(idx), dtype=torch.int64)
+    recorded.append((int(high), out.clone().numpy()))
+    return out
+
+  torch.randint = replay
+  try:
+    model(data)
+  finally:
+    torch.randint = randint
+  compute_supervision_fine(data, spv_cfg)
+  loss_fn(data)
+  data['loss'].backward()
+  grads = {n: (p.grad if p.grad is not None else torch.zeros_like(p)).detach().numpy()
+           for n, p in model.named_parameters()}
+  data['grad_none_keys'] = [n for n, p in model.named_parameters() if p.grad is None]
+  data['bn_after'] = {f'{name}.{k}': v.detach().numpy()
+                      for name, m in model.named_modules() if isinstance(m, torch.nn.BatchNorm2d)
+                      for k, v in (('running_mean', m.running_mean), ('running_var', m.running_var),
+                                   ('num_batches_tracked', m.num_batches_tracked))}
+  data['sym_epi_dist'] = _official_sym_epi_dist(loss_fn, data)
+  return data, grads, recorded
+
+
+def _official_sym_epi_dist(loss_fn, data):
+  from kornia.geometry.epipolar import numeric
+  with __import__('torch').no_grad():
+    t = data['T_0to1']
+    e = numeric.cross_product_matrix(t[:, :3, 3]) @ t[:, :3, :3]
+    b = data['m_bids']
+    return loss_fn._symmetric_epipolar_distance(   # pylint: disable=protected-access
+        data['mkpts0_f_train'], data['mkpts1_f_train'], e[b], data['K0'][b], data['K1'][b]).numpy()
+
+
+def official_pretrain_step(official: str, config: dict, state_dict: dict, arrays: dict, dtype):
+  """One official MIM step (`PL_XoFTR_Pretrain._trainval_inference` with the MAE masks
+  given), then `loss.backward()`. Returns (data dict, {parameter name: grad})."""
+  import torch
+  _official_import(official)
+  from src.losses.xoftr_loss_pretrain import XoFTRLossPretrain   # the official code
+  from src.utils.pretrain_utils import get_target
+  from src.xoftr import XoFTR_Pretrain
+  model = XoFTR_Pretrain(config['xoftr'])
+  model.load_state_dict(dict(state_dict))
+  model.to(dtype).train()
+  data = _torch_inputs(arrays, PRETRAIN_INPUTS, dtype)
+  model(data)
+  get_target(data)
+  XoFTRLossPretrain(config)(data)
+  data['loss'].backward()
+  grads = {n: (p.grad if p.grad is not None else torch.zeros_like(p)).detach().numpy()
+           for n, p in model.named_parameters()}
+  data['grad_none_keys'] = [n for n, p in model.named_parameters() if p.grad is None]
+  data['bn_after'] = {f'{name}.{k}': v.detach().numpy()
+                      for name, m in model.named_modules() if isinstance(m, torch.nn.BatchNorm2d)
+                      for k, v in (('running_mean', m.running_mean), ('running_var', m.running_var),
+                                   ('num_batches_tracked', m.num_batches_tracked))}
+  return data, grads
+
+
+def _recorded_draws(z) -> list:
+  """The fixture's torch.randint calls as (high, indices), in call order."""
+  highs = [int(h) for h in z['randint_calls_high']]
+  draws = [z['gt_pad_indices']]
+  if len(highs) == 2:
+    draws.insert(0, z['pred_indices'])
+  return list(zip(highs[-len(draws):], draws))
+
+
+def training_torch_worker(job: dict, out_path: str) -> int:
+  """The official float64 replay of a fixture directory's two steps -> one .npz."""
+  import torch
+  torch.set_num_threads(job['threads'])
+  fixtures = pathlib.Path(job['fixtures'])
+  config = json.loads((fixtures / 'small_config.json').read_text())
+  dtype = getattr(torch, job['dtype'])
+  out = {}
+  load = lambda name: {k[len('matcher.'):] if k.startswith('matcher.') else k: v for k, v in
+                       torch.load(fixtures / name, map_location='cpu')['state_dict'].items()}
+  if (fixtures / 'train_step.npz').is_file():
+    with np.load(fixtures / 'train_step.npz') as z:
+      arrays = dict(z)
+    data, grads, _ = official_matching_step(job['official'], config, load('xoftr_small_random.ckpt'),
+                                            arrays, dtype, _recorded_draws(arrays))
+    out.update({f'train/grad/{k}': v for k, v in grads.items()})
+    for k in ('loss_c', 'loss_f', 'loss_sub', 'loss'):
+      out[f'train/{k}'] = float(data['loss_scalars'][k])
+    for k in ('b_ids', 'i_ids', 'j_ids', 'm_bids'):
+      out[f'train/{k}'] = data[k].numpy()
+    out['train/conf_matrix_gt'] = data['conf_matrix_gt'].numpy() > 0
+  if (fixtures / 'pretrain_step.npz').is_file():
+    with np.load(fixtures / 'pretrain_step.npz') as z:
+      arrays = dict(z)
+    data, grads = official_pretrain_step(job['official'], config,
+                                         load('xoftr_small_pretrain_random.ckpt'), arrays, dtype)
+    out.update({f'pretrain/grad/{k}': v for k, v in grads.items()})
+    out['pretrain/loss'] = float(data['loss'].detach())
+    out['pretrain/b_ids'] = data['b_ids'].numpy()
+  np.savez(out_path, **out)
+  return 0
+
+
+def port_training_steps(fixtures: pathlib.Path, float64: bool = True) -> dict:
+  """The port's two steps on a fixture directory (the official draws injected), in
+  float64 (`jax_enable_x64`, every parameter and float input cast) or float32.
+  Returns the same keys as `training_torch_worker`'s file."""
+  import jax
+  if float64:
+    jax.config.update('jax_enable_x64', True)
+  import jax.numpy as jnp
+  from xoftr_jax import checkpoint, config_utils, mim, objectives, model as model_lib
+  from xoftr_testing import reference
+  dtype = jnp.float64 if float64 else jnp.float32
+  cast = lambda tree: jax.tree.map(
+      lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating)
+      else jnp.asarray(a), tree)
+  config = config_utils.from_official(json.loads((fixtures / 'small_config.json').read_text()))
+  out = {}
+  if (fixtures / 'train_step.npz').is_file():
+    with np.load(fixtures / 'train_step.npz') as z:
+      arrays = dict(z)
+    net = model_lib.build(config)
+    variables = cast(checkpoint.read_weights(fixtures / 'xoftr_small_random.ckpt',
+                                             model_lib.variable_shapes(net)))
+    batch = {k: arrays[k] for k in objectives.MATCHING_KEYS if k in arrays}
+    batch.update(image0=arrays['image0'][:, 0], image1=arrays['image1'][:, 0])
+    batch = cast(objectives.select_arrays(batch, objectives.MATCHING_KEYS))
+    injected = {k: jnp.asarray(arrays[k]) for k in objectives.INJECTABLE}
+    grad_fn = jax.jit(jax.value_and_grad(
+        lambda p, s, b: objectives.matching_loss(p, s, b, None, net, config, injected),
+        has_aux=True))
+    (_, (terms, _, aux)), grads = grad_fn(variables['params'], variables['batch_stats'], batch)
+    out.update({f'train/grad/{k}': v for k, v in reference.torch_grads(grads).items()})
+    for k in ('loss_c', 'loss_f', 'loss_sub', 'loss'):
+      out[f'train/{k}'] = float(terms[k])
+    co = aux['output'].coarse
+    valid = np.asarray(co.valid)
+    for k in ('b_ids', 'i_ids', 'j_ids'):
+      out[f'train/{k}'] = np.asarray(getattr(co, k))[valid]
+    out['train/conf_matrix_gt'] = np.asarray(aux['supervision']['conf_matrix_gt'])
+  if (fixtures / 'pretrain_step.npz').is_file():
+    with np.load(fixtures / 'pretrain_step.npz') as z:
+      arrays = dict(z)
+    net = mim.build(config)
+    variables = cast(mim.read_weights(fixtures / 'xoftr_small_pretrain_random.ckpt', net))
+    batch = {'image0_norm': arrays['image0_norm'][:, 0], 'image1_norm': arrays['image1_norm'][:, 0],
+             **{k: arrays[k] for k in ('mae_mask0', 'mae_mask1', 'mask0', 'mask1')}}
+    batch = cast(objectives.select_arrays(batch, objectives.PRETRAIN_KEYS))
+    grad_fn = jax.jit(jax.value_and_grad(
+        lambda p, s, b: objectives.pretrain_loss(p, s, b, net, config), has_aux=True))
+    (_, (terms, _, aux)), grads = grad_fn(variables['params'], variables['batch_stats'], batch)
+    out.update({f'pretrain/grad/{k}': v for k, v in reference.torch_grads(grads).items()})
+    out['pretrain/loss'] = float(terms['loss'])
+    out['pretrain/b_ids'] = np.asarray(aux['output'].b_ids)[np.asarray(aux['output'].valid)]
+  return out
+
+
+def training_agreement(ours: dict, ref: dict, rtol: float = TRAINING_RTOL) -> list[dict]:
+  """Per-quantity agreement rows of two step replays (`port_training_steps` vs the official).
+
+  Gradients: max|d| / max|ref| per tensor (PyTorch names and layouts; a tensor the
+  reference has and the port does not create must be all zero there). Losses: relative
+  difference. Index sets: identical.
+  """
+  from xoftr_jax import checkpoint
+  rows = []
+  for tag in ('train', 'pretrain'):
+    grad_keys = sorted(k for k in ref if k.startswith(f'{tag}/grad/'))
+    if not grad_keys:
+      continue
+    for key in grad_keys:
+      r = np.asarray(ref[key], np.float64)
+      if key not in ours:
+        ok = not np.any(r)
+        rows.append({'name': key, 'rel': 0.0 if ok else np.inf, 'passed': ok,
+                     'note': 'not created here; reference gradient is zero' if ok else 'missing'})
+        continue
+      o = checkpoint.to_torch_layout(np.asarray(ours[key], np.float64), r.shape)
+      scale = float(np.abs(r).max())
+      err = float(np.abs(o - r).max())
+      rel = err / scale if scale > 0 else (0.0 if err == 0 else np.inf)
+      rows.append({'name': key, 'rel': rel, 'passed': rel <= rtol, 'note': f'max|ref| {scale:.3g}'})
+    for key in sorted(k for k in ref if k.startswith(f'{tag}/loss')):
+      o, r = float(ours[key]), float(ref[key])
+      rel = abs(o - r) / max(abs(r), 1e-300)
+      rows.append({'name': key, 'rel': rel, 'passed': rel <= rtol, 'note': f'{o:.12g} vs {r:.12g}'})
+    for key in sorted(k for k in ref if k.startswith(tag + '/') and k.split('/')[-1] in
+                      ('b_ids', 'i_ids', 'j_ids', 'conf_matrix_gt')):
+      o, r = np.asarray(ours[key]), np.asarray(ref[key])
+      same = o.shape == r.shape and bool(np.all(o == r))
+      rows.append({'name': key, 'rel': 0.0 if same else np.inf, 'passed': same,
+                   'note': 'identical' if same else f'shape {o.shape} vs {r.shape}'})
+  return rows
+
+
+def training_main(args) -> int:
+  """--training: the official float64 step replay beside the port's, per-tensor agreement."""
+  fixtures = pathlib.Path(args.fixtures)
+  if not args.official:
+    raise SystemExit('--training needs --official (a checkout of the official repository)')
+  tmp = pathlib.Path(tempfile.mkdtemp(prefix='compare_torch_training_'))
+  job = {'fixtures': str(fixtures), 'official': args.official, 'threads': args.threads,
+         'dtype': args.training_dtype}
+  (tmp / 'job.json').write_text(json.dumps(job))
+  print(f'official {args.training_dtype} replay of {fixtures} ...', file=sys.stderr, flush=True)
+  subprocess.run([args.torch_python, __file__, '--worker', 'training', str(tmp / 'job.json'),
+                  str(tmp / 'official.npz')], check=True)
+  with np.load(tmp / 'official.npz') as z:
+    ref = dict(z)
+  print(f'port {args.training_dtype} replay ...', file=sys.stderr, flush=True)
+  ours = port_training_steps(fixtures, float64=args.training_dtype == 'float64')
+  rows = training_agreement(ours, ref, args.training_rtol)
+  print(f"{'quantity':64s} {'max rel err':>12s}  result")
+  for r in rows:
+    print(f"{r['name']:64s} {r['rel']:12.3g}  {'pass' if r['passed'] else 'FAIL'}  {r['note']}")
+  for tag in ('train', 'pretrain'):
+    grads = [r for r in rows if r['name'].startswith(f'{tag}/grad/')]
+    if grads:
+      worst = max(grads, key=lambda r: r['rel'])
+      print(f"{tag}: {sum(r['passed'] for r in grads)}/{len(grads)} gradient tensors within "
+            f"{args.training_rtol:g} relative; worst {worst['rel']:.2e} ({worst['name']})")
+  n_fail = sum(not r['passed'] for r in rows)
+  print(f'{len(rows) - n_fail} passed, {n_fail} failed')
+  if args.json:
+    pathlib.Path(args.json).write_text(json.dumps(rows, indent=1))
+  return 0 if n_fail == 0 else 1
+
+
 # ----------------------------------------------------------------------------- driver
 
 def main(argv=None) -> int:
@@ -279,15 +587,25 @@ def main(argv=None) -> int:
   parser.add_argument('--warmup', type=int, default=2)
   parser.add_argument('--threads', type=int, default=2, help='torch threads')
   parser.add_argument('--plain-xla', action='store_true',
-                      help="JAX without the model's XLA compiler options (model.compiler_options)")
+                      help="JAX without the model's XLA compiler options (runtime.compiler_options)")
   parser.add_argument('--torch-python', default=sys.executable,
                       help='Python with torch for the official worker (default: this one)')
   parser.add_argument('--json', help='write all results here')
+  parser.add_argument('--training', action='store_true',
+                      help='replay the training and MIM steps of --fixtures (train_step.npz, '
+                      'pretrain_step.npz) in the official code and in the port, side by side, '
+                      'and report per-tensor gradient agreement (needs --official)')
+  parser.add_argument('--training-dtype', choices=('float64', 'float32'), default='float64')
+  parser.add_argument('--training-rtol', type=float, default=TRAINING_RTOL,
+                      help='per-tensor max|d| / max|ref| bound of --training')
   parser.add_argument('--worker', nargs=3, help=argparse.SUPPRESS)   # internal: kind job out
   args = parser.parse_args(argv)
   if args.worker:
     return worker_main(*args.worker)
+  if args.training:
+    return training_main(args)
 
+  import tqdm   # pylint: disable=import-outside-toplevel (the torch worker does without it)
   size = tuple(map(int, args.size.split('x')))
   pairs = load_pairs(pathlib.Path(args.fixtures), pathlib.Path(args.data), size, args.pairs)
   if not pairs:
