@@ -18,11 +18,15 @@ run and trains on:
   METU-VisTIR visible images rendered pseudo-thermal) plus the METU-VisTIR
   thermal images against themselves. The RoadScene test split is never read.
 
-  python train.py --config configs/xoftr_tiny_roadscene.py --workdir runs/tiny
   python train.py --config configs/xoftr_tiny_general.py --workdir runs/general
-  python tools/convert_weights.py runs/general xoftr_tiny_roadscene.npz \\
+  python tools/convert_weights.py runs/general general.npz \\
       --set preprocess.pad_square=True --set model.match_coarse.border_rm=0 \\
       --set model.fine.thr=0.05
+
+Status (docs/model_card.md, "Stage 2"): run to step 1100 once; it fixed the
+self, identity and negative pairs but lost most of stage 1's accuracy on the
+paper's family and its confidences collapsed, so it is NOT shipped. Resume with
+a larger `total_steps` only after the ablations listed there.
 """
 import ml_collections
 
@@ -47,8 +51,9 @@ AUGMENT = dict(geometry=GEOMETRY, photometric=True, thermal_invert_prob=0.3, neg
 
 def get_config():
   config = xoftr_tiny_roadscene.get_config()
-  config.init_from = 'runs/tiny'       # stage 1's run (its last step = the stage-1 shipped file)
-  config.total_steps = 1300
+  # Stage 1's last step: the shipped file (bit-identical to runs/tiny's step 7000).
+  config.init_from = 'xoftr_jax/weights/xoftr_tiny_roadscene.npz'
+  config.total_steps = 1100
   config.seed = 1
   config.loss.coarse_unmatched_weight = 4.0
   optim = config.optim

@@ -57,7 +57,8 @@ def test_bad_overrides_name_the_key(overrides, message):
 
 
 def test_every_shipped_config_validates():
-  for name in ('xoftr_default', 'xoftr_small', 'xoftr_tiny', 'xoftr_tiny_roadscene', 'cpu_smoke'):
+  for name in ('xoftr_default', 'xoftr_small', 'xoftr_tiny', 'xoftr_tiny_roadscene',
+               'xoftr_tiny_general', 'cpu_smoke'):
     config = config_utils.load_config(name)
     assert config_utils.validate(config) is config
 
