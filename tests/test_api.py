@@ -33,10 +33,22 @@ def test_load_image_inputs(tmp_path):
   np.testing.assert_array_equal(api.load_image(tmp_path / 'g.png'), gray / np.float32(255))
 
 
+def test_thermal_frames_keep_their_depth(tmp_path):
+  """14/16-bit radiometric frames: arrays and 16-bit files are mapped min-max, not cut to 8 bits."""
+  frame = (np.arange(40 * 56).reshape(40, 56) * 7 + 20000).astype(np.uint16)
+  expected = (frame - frame.min()) / np.float32(frame.max() - frame.min())
+  np.testing.assert_allclose(api.load_image(frame), expected, atol=1e-6)
+  cv2.imwrite(str(tmp_path / 't16.png'), frame)
+  from_file = api.load_image(tmp_path / 't16.png')
+  np.testing.assert_allclose(from_file, expected, atol=1e-6)
+  assert len(np.unique(from_file)) > 256          # more levels than an 8-bit read keeps
+
+
 @pytest.mark.parametrize('bad, error, match', [
     ('missing.png', FileNotFoundError, 'does not exist'),
     (np.zeros((2, 8, 8, 3)), ValueError, r'\[H, W\]'),
-    (np.zeros((8, 8), np.int32), ValueError, 'uint8 or float'),
+    (np.zeros((8, 8), bool), ValueError, 'uint8, another integer type'),
+    (np.zeros((8, 8), complex), ValueError, 'uint8, another integer type'),
     (np.full((8, 8), 2.0), ValueError, r'in \[0, 1\]'),
     (np.full((8, 8), np.nan), ValueError, 'NaN'),
 ])

@@ -87,17 +87,20 @@ def load_image(image: ImageLike) -> np.ndarray:
   """A gray float32 image `[H, W]` in [0, 1] from a path or an array.
 
   Arrays may be `[H, W]`, `[H, W, 1]` or RGB `[H, W, 3]` (RGB order, as PIL and
-  imageio give them), uint8 (0..255) or float (0..1). Paths are read with
-  OpenCV in gray, like the official code.
+  imageio give them), uint8 (0..255), float (0..1) or another integer type
+  (e.g. a 14/16-bit radiometric thermal frame, mapped min-max onto [0, 1] by
+  `data.io.normalize_thermal`). Paths are read with OpenCV in gray, like the
+  official code; 16-bit and float files keep their depth and are mapped min-max
+  too (`data.io.read_gray_unit`), 8-bit files give `u8 / 255` as before.
   """
   if isinstance(image, (str, os.PathLike)):
     path = pathlib.Path(image)
     if not path.is_file():
       raise FileNotFoundError(f'image {path} does not exist')
-    arr = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if arr is None:
-      raise ValueError(f'image {path} could not be read (not an image format OpenCV knows)')
-    return arr.astype(np.float32) / 255.0
+    try:
+      return io.read_gray_unit(path)
+    except (FileNotFoundError, ValueError) as e:
+      raise ValueError(f'image {path} could not be read (not an image format OpenCV knows)') from e
   arr = np.asarray(image)
   if arr.size == 0:
     raise ValueError(f'image array is empty (shape {arr.shape})')
@@ -109,8 +112,11 @@ def load_image(image: ImageLike) -> np.ndarray:
     raise ValueError(f'image array must be [H, W], [H, W, 1] or [H, W, 3], got shape {arr.shape}')
   if arr.dtype == np.uint8:
     return arr.astype(np.float32) / 255.0
+  if np.issubdtype(arr.dtype, np.integer):
+    return io.normalize_thermal(arr, 'minmax', dtype=np.float32)
   if not np.issubdtype(arr.dtype, np.floating):
-    raise ValueError(f'image array must be uint8 or float, got dtype {arr.dtype}')
+    raise ValueError(f'image array must be uint8, another integer type (thermal) or float, '
+                     f'got dtype {arr.dtype}')
   arr = arr.astype(np.float32)
   if not np.all(np.isfinite(arr)):
     raise ValueError('image array contains NaN or inf')
