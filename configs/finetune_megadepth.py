@@ -21,6 +21,7 @@ def get_config():
   config.num_epochs = 30
   config.optim.canonical_lr = 8e-3
   config.optim.warmup_step = 1875      # 3 epochs in the official run
+  config.optim.warmup_scaling = 'official'   # as train.py/pretrain.py: 1875 -> 7500 steps at batch 16
   config.optim.warmup_ratio = 0.1
   config.optim.milestones = (8, 12, 16, 20, 24, 30, 36, 42)
   config.model.match_coarse.train_coarse_percent = 0.3

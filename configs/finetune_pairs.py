@@ -22,6 +22,7 @@ def get_config():
   config.num_epochs = 30
   config.optim.canonical_lr = 8e-3     # official visible_thermal.py
   config.optim.warmup_step = 1875
+  config.optim.warmup_scaling = 'official'   # as train.py: 1875 -> 15000 steps at batch 8
   config.optim.warmup_ratio = 0.1
   config.optim.milestones = (8, 12, 16, 20, 24, 30, 36, 42)
   config.model.match_coarse.train_coarse_percent = 0.3

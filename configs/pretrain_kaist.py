@@ -17,6 +17,7 @@ def get_config():
   config.num_epochs = 15
   config.optim.canonical_lr = 4e-3
   config.optim.warmup_step = 1250      # 2 epochs in the official run
+  config.optim.warmup_scaling = 'official'   # as train.py/pretrain.py: 1250 -> 20000 steps at batch 4
   config.optim.warmup_ratio = 0.1
   config.optim.milestones = (4, 6, 8, 10, 12, 14, 16, 18)
   config.eval.kind = 'none'            # MIM: the loss and reconstructions are logged

@@ -17,6 +17,11 @@ def add_training_fields(config: ml_collections.ConfigDict, objective: str) -> ml
   optim.canonical_bs = 64               # lr = canonical_lr * batch_size / canonical_bs
   optim.weight_decay = 0.1
   optim.warmup_step = 4800
+  # 'official': warmup_step is scaled by the batch as train.py/pretrain.py do,
+  # floor(warmup_step / (batch_size / canonical_bs)) (the official-recipe
+  # configs); 'none': warmup_step steps as written (this project's own
+  # small-batch runs, whose schedules were set in steps, keep them exactly).
+  optim.warmup_scaling = 'none'
   optim.warmup_ratio = 0.0
   optim.milestones = (3, 6, 9, 12)      # epochs
   optim.gamma = 0.5

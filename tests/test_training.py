@@ -76,6 +76,59 @@ def test_optimizer_recipe():
     optimizer.build_optimizer(ml_collections.ConfigDict({**optim.to_dict(), 'name': 'sgd'}), 16, 5)
 
 
+def test_official_warmup_is_scaled_by_the_global_batch():
+  """train.py / pretrain.py: WARMUP_STEP = floor(WARMUP_STEP / (global batch / CANONICAL_BS))."""
+  from xoftr_jax import optimizer
+  from xoftr_jax.configs import finetune_megadepth, finetune_pairs, pretrain_kaist
+  finetune, pretrain = finetune_megadepth.get_config(), pretrain_kaist.get_config()
+  assert finetune.optim.warmup_scaling == pretrain.optim.warmup_scaling == 'official'
+  # The official runs: fine-tuning on 8 GPUs x 2, pretraining on 2 GPUs x 2.
+  assert (finetune.batch_size, pretrain.batch_size) == (16, 4)
+  assert optimizer.warmup_steps(finetune.optim, 16) == 7500
+  assert optimizer.warmup_steps(pretrain.optim, 4) == 20000
+  assert optimizer.warmup_steps(finetune_pairs.get_config().optim, 8) == 15000
+  default = ml_collections_dict(warmup_step=4800, canonical_bs=64, warmup_scaling='official')
+  assert [optimizer.warmup_steps(default, b) for b in (16, 24, 64, 128)] == [19200, 12800, 4800, 2400]
+  # The schedule warms up over the scaled length: true lr 2e-3, base 2e-4.
+  _, sched = optimizer.build_optimizer(finetune.optim, 16, steps_per_epoch=2300)
+  assert float(sched(3750)) == pytest.approx(2e-4 + 0.5 * 1.8e-3)
+  assert float(sched(7500)) == pytest.approx(2e-4 + 7499 / 7500 * 1.8e-3)
+  with pytest.raises(ValueError, match='warmup_scaling'):
+    optimizer.warmup_steps(ml_collections_dict(warmup_step=10, canonical_bs=64,
+                                               warmup_scaling='linear'), 16)
+
+
+def ml_collections_dict(**values):
+  import ml_collections
+  return ml_collections.ConfigDict(values)
+
+
+# lr of configs/xoftr_tiny_roadscene.py (steps_per_epoch 104) as computed before
+# optim.warmup_scaling existed: the shipped weights' schedule, to the bit.
+ROADSCENE_LR = {
+    0: 9.999999747378752e-05, 1: 0.00010599999950500205, 2: 0.00011199999426025897,
+    5: 0.00013000000035390258, 50: 0.0004000000189989805, 99: 0.0006940000457689166,
+    100: 0.0007000000332482159, 149: 0.000994000001810491, 150: 0.000994000001810491,
+    1871: 0.000994000001810491, 1872: 0.0004970000009052455, 2184: 0.00024850000045262277,
+    4368: 0.00012425000022631139, 5928: 6.212500011315569e-05, 6999: 6.212500011315569e-05}
+
+
+def test_the_project_runs_keep_their_schedules():
+  """Small-batch runs set their warm-up in steps ('none'): unchanged by the official scaling."""
+  import importlib
+  from xoftr_jax import optimizer
+  from xoftr_jax.configs import cpu_smoke, xoftr_tiny_roadscene
+  config = xoftr_tiny_roadscene.get_config()
+  assert config.optim.warmup_scaling == 'none'
+  _, sched = optimizer.build_optimizer(config.optim, config.batch_size, steps_per_epoch=104)
+  assert {k: float(sched(k)) for k in ROADSCENE_LR} == ROADSCENE_LR
+  others = [cpu_smoke.get_config(), cpu_smoke.get_config('pretrain')]
+  if (REPO / 'configs' / 'xoftr_tiny_general.py').exists():
+    others.append(importlib.import_module('xoftr_jax.configs.xoftr_tiny_general').get_config())
+  for other in others:
+    assert optimizer.warmup_steps(other.optim, other.batch_size) == other.optim.warmup_step
+
+
 def test_pretraining_end_to_end(pairs, tmp_path):
   from xoftr_jax import training
   result = training.train_and_evaluate(smoke_config(pairs, 'pretrain', total_steps=2,
