@@ -27,6 +27,14 @@ def add_training_fields(config: ml_collections.ConfigDict, objective: str) -> ml
   optim.gamma = 0.5
   optim.gradient_clipping = 0.5
 
+  # Training step precision: 'auto' (bfloat16 operands of the dense layers and
+  # convolutions on GPU/TPU, float32 on CPU), 'float32' or 'bfloat16'.
+  # Parameters, gradients, the optimiser, BatchNorm statistics, softmaxes and
+  # the losses stay float32. The float32 products follow model.matmul_precision
+  # ('highest' = true float32; 'default' lets GPUs use TF32 and TPUs bf16 passes).
+  config.train_precision = ml_collections.ConfigDict()
+  config.train_precision.compute_dtype = 'auto'
+
   config.log_every_steps = 100
   config.checkpoint_every_steps = 1000
   config.keep_checkpoints = 3           # the last N (plus the best by eval.best_metric)

@@ -191,6 +191,101 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monk
   with pytest.raises(training.NonFiniteLossError, match='non-finite loss .* at step 3'):
     training.train_and_evaluate(config, tmp_path / 'run')
   assert sorted(p.name for p in (tmp_path / 'run' / 'checkpoints').iterdir()) == ['1', '2']
+  # Metrics are read at log and checkpoint steps only (the host does not wait for
+  # each step): the NaN of step 3 is found at step 4 and named; nothing was saved.
+  calls.clear()
+  config = one_pair_config(tmp_path / 'one', total_steps=5, checkpoint_every_steps=4,
+                           log_every_steps=4)
+  with pytest.raises(training.NonFiniteLossError, match='non-finite loss .* at step 3'):
+    training.train_and_evaluate(config, tmp_path / 'deferred')
+  assert not list((tmp_path / 'deferred' / 'checkpoints').iterdir())
+
+
+def test_sigterm_saves_and_an_old_format_checkpoint_resumes_exactly(tmp_path, monkeypatch):
+  """SIGTERM during step 1 saves step 1 and returns; that checkpoint, with its data item
+  rewritten as checkpoints before per-process iterator states had it, resumes bit-identically."""
+  from xoftr_jax import distributed, training
+  config = one_pair_config(write_pairs(tmp_path / 'one', n=3), total_steps=3,
+                           checkpoint_every_steps=100)
+  full = training.train_and_evaluate(config, tmp_path / 'full')
+  real, calls = distributed.global_batch, []
+
+  def preempting(local, mesh):   # the 2nd batch is loaded while step 1 runs
+    calls.append(1)
+    if len(calls) == 2:
+      os.kill(os.getpid(), signal.SIGTERM)
+    return real(local, mesh)
+
+  monkeypatch.setattr(distributed, 'global_batch', preempting)
+  handler = signal.getsignal(signal.SIGTERM)
+  stopped = training.train_and_evaluate(config, tmp_path / 'run')
+  monkeypatch.undo()
+  assert stopped['preempted'] and stopped['step'] == 1, stopped
+  assert signal.getsignal(signal.SIGTERM) is handler   # training's handler is removed again
+  assert [p.name for p in (tmp_path / 'run' / 'checkpoints').iterdir()] == ['1']
+  data_file = tmp_path / 'run' / 'checkpoints' / '1' / 'data' / 'metadata'
+  saved = json.loads(data_file.read_text())
+  assert saved['process_count'] == 1 and saved['worker_count'] == 0
+  assert len(saved['processes']) == 1
+  data_file.write_text(json.dumps(saved['processes'][0]))   # the format of earlier checkpoints
+  resumed = training.train_and_evaluate(config, tmp_path / 'run')
+  assert resumed['step'] == 3
+  for x, y in zip(jax.tree.leaves(jax.device_get(full['state'].params)),
+                  jax.tree.leaves(jax.device_get(resumed['state'].params))):
+    np.testing.assert_array_equal(x, y)
+  # A finished run has nothing to do: it says so and writes no event file.
+  events = sorted((tmp_path / 'run' / 'tensorboard').iterdir())
+  again = training.train_and_evaluate(config, tmp_path / 'run')
+  assert again['step'] == 3 and again['history'] == []
+  assert sorted((tmp_path / 'run' / 'tensorboard').iterdir()) == events
+  # Another worker count would not continue the data stream: refused.
+  config = one_pair_config(tmp_path / 'one', total_steps=4)
+  config.data.train.worker_count = 1
+  with pytest.raises(ValueError, match='1 process.* with 0 data worker'):
+    training.train_and_evaluate(config, tmp_path / 'run')
+
+
+def test_iterator_state_is_per_process_and_checked():
+  from xoftr_jax import training
+  saved = training.data_state({'next_index': 3}, worker_count=2)
+  assert saved == {'process_count': 1, 'worker_count': 2, 'processes': [{'next_index': 3}]}
+  assert training.iterator_state_to_restore(saved, 2) == {'next_index': 3}
+  with pytest.raises(ValueError, match='2 process'):
+    training.iterator_state_to_restore(dict(saved, process_count=2, processes=[{}, {}]), 2)
+  old = {'next_index': 7}   # written before the counts were recorded: used as it is
+  assert training.iterator_state_to_restore(old, 0) is old
+
+
+def test_training_precision_policy(pairs):
+  """bfloat16 operands on GPU/TPU by default, float32 on CPU; parameters, BatchNorm
+  statistics and the optimiser state stay float32 under either."""
+  from xoftr_jax import data, optimizer, training
+  config = smoke_config(pairs)
+  assert config.train_precision.compute_dtype == 'auto'
+  assert training.compute_dtype(config) == 'float32'                    # CPU
+  assert training.compute_dtype(config, backend='gpu') == 'bfloat16'
+  assert training.compute_dtype(config, backend='tpu') == 'bfloat16'
+  config.train_precision.compute_dtype = 'float16'
+  with pytest.raises(ValueError, match='compute_dtype'):
+    training.compute_dtype(config)
+  config.train_precision.compute_dtype = 'bfloat16'
+  net, init = training.build_model(config)
+  tx, _ = optimizer.build_optimizer(config.optim, 2, 10)
+  state = jax.eval_shape(training.make_create_state(net, init, tx, 0))
+  batch = next(iter(data.build_train_loader(config.data.train, 2, process_index=0,
+                                            process_count=1, worker_count=0)))
+  batch = {k: jax.ShapeDtypeStruct(np.shape(batch[k]), np.asarray(batch[k]).dtype)
+           for k in training.batch_keys(config) if k in batch}
+  lowered = jax.jit(training.make_train_step(config, net, tx)).lower(state, batch)
+  ops = [line for line in lowered.as_text().splitlines()
+         if 'stablehlo.convolution' in line or 'stablehlo.dot_general' in line]
+  assert any('bf16' in line for line in ops if 'convolution' in line)
+  assert any('bf16' in line for line in ops if 'dot_general' in line)
+  new_state, metrics = lowered.out_info
+  floats = [x.dtype for x in jax.tree.leaves((new_state.params, new_state.batch_stats,
+                                              new_state.opt_state)) if x.dtype.kind == 'f']
+  assert floats and set(floats) == {np.dtype('float32')}
+  assert metrics['loss'].dtype == np.float32
 
 
 EQUIVALENCE = r'''

@@ -2,22 +2,41 @@
 
 `train_and_evaluate(config, workdir)` is the whole run, in the sections of
 big_vision's train.py: logging -> mesh -> input pipeline -> model and
-optimiser -> sharded state -> update step -> checkpoints (auto-resume) ->
+optimiser -> sharded state -> checkpoints (auto-resume) -> update step ->
 evaluation -> loop. The same code runs on one CPU, one GPU, a multi-GPU node
 or a multi-host slice: the global batch is sharded over a 'data' mesh axis,
 parameters and optimiser state are replicated, and every process feeds its own
 grain shard (`jax.make_array_from_process_local_data`).
 
+Several processes: every process makes every collective call, in the same
+order (the update step, the MIM picture forward, checkpoint saves, the
+evaluation's gather); no process reads arrays it does not hold. The state is
+created sharded (`jax.jit(create_state, out_shardings=...)` after
+`jax.eval_shape`), `init_from` weights are placed shard by shard
+(`jax.make_array_from_callback`). Evaluation is sharded over the processes and
+its per-pair errors gathered, so every process takes the same best-checkpoint
+decision.
+
+The host never waits for a step to read its metrics: they stay on device and
+are read (and checked for NaN/inf) at log, checkpoint and evaluation steps
+only; the next batch is loaded and transferred while the step runs, and the
+host stays at most one step ahead (so at most two batches are on device).
+
 Resumption is exact: a checkpoint holds parameters, batch statistics, the
-optimiser state, the step, the RNG and the grain iterator state, and the
-per-step key is `fold_in(rng, step)`, so a run killed after a checkpoint and
-restarted produces bit-identical parameters (CPU).
+optimiser state, the step, the RNG and every process's grain iterator state
+(with the process and worker counts, checked on resume), and the per-step key
+is `fold_in(rng, step)`, so a run killed after a checkpoint and restarted
+produces bit-identical parameters (CPU). SIGTERM (preemption) saves the current
+step and returns.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import pathlib
+import signal
+import threading
 import time
 from typing import Any
 
@@ -33,11 +52,13 @@ import tqdm
 
 from xoftr_jax import checkpoint as weights_lib
 from xoftr_jax import data as data_lib
-from xoftr_jax import distributed, mim, objectives, optimizer, visualize
+from xoftr_jax import distributed, layers, mim, objectives, optimizer, visualize
 from xoftr_jax import homography as homography_lib
 from xoftr_jax import model as model_lib
 
 log = logging.getLogger(__name__)
+
+COMPUTE_DTYPES = ('auto', 'float32', 'bfloat16')
 
 
 @flax.struct.dataclass
@@ -72,14 +93,36 @@ def batch_keys(config):
   return objectives.MATCHING_KEYS if config.objective == 'matching' else objectives.PRETRAIN_KEYS
 
 
+def compute_dtype(config, backend: str | None = None) -> str:
+  """The operand dtype of the training step's dense layers and convolutions.
+
+  `config.train_precision.compute_dtype`: 'float32', 'bfloat16', or 'auto'
+  (the default: 'bfloat16' on GPU/TPU, 'float32' on CPU, where XLA has no fast
+  bfloat16 convolution). Parameters, gradients, the optimiser, BatchNorm
+  statistics, softmaxes, normalisations and the losses stay float32
+  (`layers.precision_policy`).
+  """
+  node = config.get('train_precision') or {}
+  name = node.get('compute_dtype', 'float32')
+  if name not in COMPUTE_DTYPES:
+    raise ValueError(f'config.train_precision.compute_dtype must be one of {COMPUTE_DTYPES}, '
+                     f'got {name!r}')
+  if name == 'auto':
+    name = 'float32' if (backend or jax.default_backend()) == 'cpu' else 'bfloat16'
+  return name
+
+
 def make_train_step(config, net, tx, return_grads: bool = False):
   """The update step `(state, batch) -> (state, metrics[, grads])` (un-jitted)."""
   compute = loss_fn(config, net)
+  dtype = compute_dtype(config)
 
   def step(state: TrainState, batch):
     rng = jax.random.fold_in(state.rng, state.step)
     grad_fn = jax.value_and_grad(compute, has_aux=True)
-    (loss, (terms, batch_stats, aux)), grads = grad_fn(state.params, state.batch_stats, batch, rng)
+    with layers.precision_policy(dtype, dtype):
+      (loss, (terms, batch_stats, aux)), grads = grad_fn(state.params, state.batch_stats, batch,
+                                                         rng)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics = {k: v for k, v in terms.items() if jnp.ndim(v) == 0}
@@ -93,6 +136,23 @@ def make_train_step(config, net, tx, return_grads: bool = False):
     return (new, metrics, grads) if return_grads else (new, metrics)
 
   return step
+
+
+def make_create_state(net, init_variables, tx, seed: int):
+  """`() -> TrainState` at step 0 (fresh initialisation from `seed`), to run under `jax.jit`.
+
+  No arguments: under `jax.jit(..., out_shardings=...)` every process computes
+  its own shards, and no host value crosses processes.
+  """
+
+  def create_state():
+    init_rng, state_rng = jax.random.split(jax.random.PRNGKey(seed))
+    variables = init_variables(net, init_rng)
+    return TrainState(step=jnp.zeros((), jnp.int32), params=variables['params'],
+                      batch_stats=variables.get('batch_stats', {}),
+                      opt_state=tx.init(variables['params']), rng=state_rng)
+
+  return create_state
 
 
 def _summary_writer(workdir: pathlib.Path):
@@ -114,16 +174,44 @@ def _add_picture(writer, tag: str, bgr: np.ndarray, step: int) -> None:
       value=[summary_pb2.Summary.Value(tag=tag, image=image)]), step)
 
 
-def _log_mim_picture(writer, aux, target: np.ndarray, stride: int, step: int) -> None:
-  """Image0 of the first pair: masked input | reconstruction (masked cells) | target."""
-  out = jax.device_get(aux['output'])
-  first = np.asarray(out.b_ids) == 0
-  pred = np.asarray(out.pred0)[first]
-  shown = (np.asarray(out.ids_image0) & np.asarray(out.valid))[first]
-  image = visualize.mim_picture(np.asarray(out.masked_image0[0]), target, pred, shown, stride)
-  _add_picture(writer, 'train/mim_image0', image, step)
+# ----------------------------------------------------------------------------
+# MIM pictures (pretraining): built and called on every process.
+# ----------------------------------------------------------------------------
+def make_mim_picture_forward(config, net, state_shardings, mesh):
+  """Jitted `(state, batch) -> {masked_image0 [B,H,W], pred0 [M,...], b_ids, shown [M]}`.
+
+  A collective (BatchNorm in training mode reduces over the global batch):
+  every process calls it. Outputs are sharded on 'data', whole examples per
+  device, so each process can read its own examples (`distributed.first_local_rows`).
+  """
+  compute = loss_fn(config, net)
+
+  def forward(state, batch):
+    out = compute(state.params, state.batch_stats, batch, state.rng)[1][2]['output']
+    return {'masked_image0': out.masked_image0, 'pred0': out.pred0, 'b_ids': out.b_ids,
+            'shown': out.ids_image0 & out.valid}
+
+  return jax.jit(forward, in_shardings=(state_shardings, distributed.data_sharding(mesh)),
+                 out_shardings=distributed.data_sharding(mesh))
 
 
+def _log_mim_picture(writer, out, target: np.ndarray, stride: int, step: int) -> None:
+  """This process's first example: masked input | reconstruction (masked cells) | target.
+
+  `out` from `make_mim_picture_forward`; only addressable shards are read.
+  """
+  b_ids = distributed.first_local_rows(out['b_ids'])
+  first = b_ids == b_ids[0]
+  pred = distributed.first_local_rows(out['pred0'])[first]
+  shown = distributed.first_local_rows(out['shown'])[first]
+  masked = distributed.first_local_rows(out['masked_image0'])[0]
+  _add_picture(writer, 'train/mim_image0', visualize.mim_picture(masked, target, pred, shown,
+                                                                 stride), step)
+
+
+# ----------------------------------------------------------------------------
+# Checkpoints.
+# ----------------------------------------------------------------------------
 def _checkpoint_managers(workdir: pathlib.Path, config):
   latest = ocp.CheckpointManager(
       workdir / 'checkpoints', item_names=('state', 'data'),
@@ -138,22 +226,54 @@ def _checkpoint_managers(workdir: pathlib.Path, config):
   return latest, best
 
 
-def _save(manager, step, state, iterator, metrics=None):
+def data_state(iterator_state: dict, worker_count: int) -> dict:
+  """The checkpoint's 'data' item: every process's iterator state (a collective).
+
+  `{'process_count', 'worker_count', 'processes': [state of process 0, ...]}`.
+  """
+  return {'process_count': jax.process_count(), 'worker_count': int(worker_count),
+          'processes': distributed.allgather_json(iterator_state)}
+
+
+def iterator_state_to_restore(saved: dict, worker_count: int) -> dict:
+  """This process's iterator state from a checkpoint's 'data' item, checked.
+
+  Checkpoints written before per-process states hold one grain state (process
+  0's) and no counts. A grain state counts batches (and workers), it names no
+  example, so it serves every process of the same worker count; it is used
+  as it is.
+  """
+  if 'processes' not in saved:
+    log.warning('checkpoint data state without process/worker counts (written before they '
+                'were recorded); resuming every process from it')
+    return saved
+  have = (jax.process_count(), int(worker_count))
+  stored = (int(saved['process_count']), int(saved['worker_count']))
+  if have != stored:
+    raise ValueError(
+        f'the checkpoint was written by {stored[0]} process(es) with {stored[1]} data worker(s) '
+        f'each; this run has {have[0]} process(es) with {have[1]}. The data streams would not '
+        f'continue where they stopped: resume with the same counts '
+        f'(config.data.train.worker_count={stored[1]}), or start a new workdir with init_from')
+  return saved['processes'][jax.process_index()]
+
+
+def _save(manager, step, state, data, metrics=None):
   manager.save(step, args=ocp.args.Composite(
-      state=ocp.args.StandardSave(state),
-      data=ocp.args.JsonSave(iterator.get_state())), metrics=metrics)
+      state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data)), metrics=metrics)
 
 
 def read_run_variables(workdir, step: int | None = None) -> tuple[dict, int]:
-  """-> ({'params', 'batch_stats'} of a train.py run's checkpoint, its step).
+  """-> ({'params', 'batch_stats'} of a train.py run's checkpoint as numpy, its step).
 
-  `workdir`: the run's directory (or its `checkpoints/`); `step`: None for the latest.
+  `workdir`: the run's directory (or its `checkpoints/`); `step`: None for the
+  latest. Read on the host, whatever the devices or processes that wrote it.
   """
   path = pathlib.Path(workdir)
   root = path / 'checkpoints' if (path / 'checkpoints').is_dir() else path
   if not root.is_dir():
     raise FileNotFoundError(f'{path} is not a train.py run directory')
-  with ocp.CheckpointManager(root, item_names=('state', 'data')) as mngr:
+  with ocp.CheckpointManager(root, item_handlers={'state': ocp.PyTreeCheckpointHandler()}) as mngr:
     steps = mngr.all_steps()
     if not steps:
       raise FileNotFoundError(f'no checkpoint in {root}')
@@ -161,8 +281,12 @@ def read_run_variables(workdir, step: int | None = None) -> tuple[dict, int]:
       step = mngr.latest_step()
     elif step not in steps:
       raise FileNotFoundError(f'no checkpoint of step {step} in {root}; steps: {sorted(steps)}')
-    state = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))['state']
-  return {'params': state['params'], 'batch_stats': state['batch_stats']}, int(step)
+    tree = mngr.item_metadata(step)['state']
+    tree = {k: v for k, v in getattr(tree, 'tree', tree).items() if k in ('params', 'batch_stats')}
+    as_numpy = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree)
+    state = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+        item=tree, restore_args=as_numpy, partial_restore=True)))['state']
+  return {'params': state['params'], 'batch_stats': state.get('batch_stats', {})}, int(step)
 
 
 def _source_variables(path: pathlib.Path, template) -> dict:
@@ -181,20 +305,14 @@ def _source_variables(path: pathlib.Path, template) -> dict:
   return out
 
 
-def load_initial_variables(path, template) -> dict:
-  """`template` variables with every leaf that exists, with the same shape, in `path`.
-
-  `path`: an orbax workdir (its latest checkpoint), a project `.npz` or an
-  official `.ckpt`, e.g. MIM pretraining weights for fine-tuning (the shared
-  backbone, transformer and fine process; mask tokens and the MIM `out_proj`
-  have no counterpart and the matching heads keep their initialisation).
-  """
+def _merge_initial(path, template, convert) -> dict:
+  """`template` with every leaf that `path` has with the same shape replaced by `convert(host, leaf)`."""
   from flax import traverse_util  # pylint: disable=g-import-not-at-top
   source = _source_variables(pathlib.Path(path), template)
   merged, taken = {}, 0
   for key, value in traverse_util.flatten_dict(template).items():
     if key in source and tuple(np.shape(source[key])) == tuple(np.shape(value)):
-      merged[key] = jnp.asarray(source[key], value.dtype)
+      merged[key] = convert(np.asarray(source[key], value.dtype), value)
       taken += 1
     else:
       merged[key] = value
@@ -204,8 +322,31 @@ def load_initial_variables(path, template) -> dict:
   return traverse_util.unflatten_dict(merged)
 
 
+def load_initial_variables(path, template) -> dict:
+  """`template` variables with every leaf that exists, with the same shape, in `path`.
+
+  `path`: an orbax workdir (its latest checkpoint), a project `.npz` or an
+  official `.ckpt`, e.g. MIM pretraining weights for fine-tuning (the shared
+  backbone, transformer and fine process; mask tokens and the MIM `out_proj`
+  have no counterpart and the matching heads keep their initialisation).
+  """
+  return _merge_initial(path, template, lambda host, _: jnp.asarray(host))
+
+
+def place_initial_variables(path, state: TrainState) -> TrainState:
+  """`state` (sharded) with its parameters and BatchNorm statistics taken from `path`.
+
+  As `load_initial_variables`; every process reads `path` and places its own
+  shards of each loaded leaf in the leaf's sharding. The optimiser state does not
+  depend on parameter values (AdamW moments start at zero) and is kept.
+  """
+  template = {'params': state.params, 'batch_stats': state.batch_stats}
+  merged = _merge_initial(path, template, lambda host, leaf: distributed.place(host, leaf.sharding))
+  return state.replace(params=merged['params'], batch_stats=merged.get('batch_stats', {}))
+
+
 # ----------------------------------------------------------------------------
-# Evaluation (runs on the first process, on one local device).
+# Evaluation: sharded over the processes, one jitted forward for the run.
 # ----------------------------------------------------------------------------
 def _local(tree):
   """A replicated global array tree -> arrays on this process's first device."""
@@ -219,54 +360,147 @@ def _content_size(pixel_mask: np.ndarray, scale: np.ndarray) -> tuple[int, int]:
   return int(round(w * scale[0])), int(round(h * scale[1]))
 
 
-def evaluate(config, net, variables, loader, max_pairs: int = 0):
-  """Validation metrics and a few match pictures.
+class Evaluator:
+  """Validation metrics and a few match pictures, the same on every process.
 
   'homography': RANSAC homography from the matches vs `H_0to1` (both in
   original pixels), AUC of the mean corner error at 3/5/10 px (failures count
   as infinite error). 'pose': the official METU-VisTIR protocol (essential
   matrix, RANSAC 1.5 px), AUC at 5/10/20 degrees.
+
+  Process p of P evaluates pairs p, p + P, ... (of the first `eval.max_pairs`)
+  on its first local device, with no collective; the per-pair errors are then
+  gathered (every process must call `__call__`), so every process computes the
+  same metrics from the same numbers, and the pairs and metrics do not depend
+  on P. The pictures are process 0's first pairs. The forward is jitted once
+  for the run (one compile per image size).
   """
-  from xoftr_jax.evaluation import metrics as metrics_lib  # pylint: disable=g-import-not-at-top
-  kind = config.eval.kind
-  forward = jax.jit(lambda v, a, b, m0, m1, s0, s1: net.apply(v, a, b, m0, m1, s0, s1))
-  errors, matches, pictures = [], [], []
-  for n, batch in enumerate(loader):
-    if max_pairs and n >= max_pairs:
-      break
-    arr = {k: jnp.asarray(batch[k]) for k in ('image0', 'image1', 'mask0', 'mask1', 'scale0', 'scale1')}
-    out = jax.device_get(forward(variables, arr['image0'][..., None], arr['image1'][..., None],
-                                 arr['mask0'], arr['mask1'], arr['scale0'], arr['scale1']))
-    for b in range(out.valid.shape[0]):
-      v = out.valid[b]
-      k0, k1, conf = out.keypoints0[b][v], out.keypoints1[b][v], out.confidence[b][v]
-      matches.append(len(conf))
-      if kind == 'homography':
-        w0, h0 = _content_size(batch['pixel_mask0'][b], batch['scale0'][b])
-        h_est = None
-        if len(k0) >= 4:
-          h_est, _ = cv2.findHomography(k0.astype(np.float64), k1.astype(np.float64), cv2.RANSAC,
-                                        config.eval.ransac_threshold)
-        errors.append(homography_lib.corner_error(h_est, np.asarray(batch['H_0to1'][b], np.float64),
-                                                  w0, h0))
-      elif kind == 'pose':
-        res = metrics_lib.estimate_pose(k0, k1, batch['K0'][b], batch['K1'][b], 1.5, 0.99999)
-        if res is None:
-          errors.append(np.inf)
-        else:
-          t_err, r_err = metrics_lib.relative_pose_error(batch['T_0to1'][b], res[0], res[1])
-          errors.append(max(t_err, r_err))
-      if len(pictures) < config.eval.num_pictures:
-        pictures.append(visualize.draw_matches(batch['image0'][b], batch['image1'][b],
-                                               k0 / batch['scale0'][b], k1 / batch['scale1'][b], conf))
-  if kind == 'homography':
-    thresholds, unit = metrics_lib.HOMOGRAPHY_AUC_THRESHOLDS, 'px'
-  else:
-    thresholds, unit = metrics_lib.POSE_AUC_THRESHOLDS, 'deg'
-  result = {f'{k}{unit}': 100.0 * v for k, v in metrics_lib.error_auc(errors, thresholds).items()}
-  result['matches_per_pair'] = float(np.mean(matches)) if matches else 0.0
-  result['num_pairs'] = len(errors)
-  return result, pictures
+
+  def __init__(self, config, net, data_config):
+    self.config = config
+    p, n = jax.process_index(), jax.process_count()
+    self.loader = data_lib.build_eval_loader(data_config, 1, process_index=p, process_count=n,
+                                             worker_count=0)
+    total = self.loader.examples_per_epoch
+    if config.eval.max_pairs:
+      total = min(total, config.eval.max_pairs)
+    self.num_local = len(range(p, total, n))
+    self.forward = jax.jit(
+        lambda v, a, b, m0, m1, s0, s1: net.apply(v, a, b, m0, m1, s0, s1))
+
+  def _pair_error(self, batch, b, k0, k1) -> float:
+    config = self.config
+    if config.eval.kind == 'homography':
+      w0, h0 = _content_size(batch['pixel_mask0'][b], batch['scale0'][b])
+      h_est = None
+      if len(k0) >= 4:
+        h_est, _ = cv2.findHomography(k0.astype(np.float64), k1.astype(np.float64), cv2.RANSAC,
+                                      config.eval.ransac_threshold)
+      return float(homography_lib.corner_error(h_est, np.asarray(batch['H_0to1'][b], np.float64),
+                                               w0, h0))
+    from xoftr_jax.evaluation import metrics as metrics_lib  # pylint: disable=g-import-not-at-top
+    res = metrics_lib.estimate_pose(k0, k1, batch['K0'][b], batch['K1'][b], 1.5, 0.99999)
+    if res is None:
+      return float('inf')
+    t_err, r_err = metrics_lib.relative_pose_error(batch['T_0to1'][b], res[0], res[1])
+    return float(max(t_err, r_err))
+
+  def local_errors(self, variables) -> tuple[list[float], list[int], list[np.ndarray]]:
+    """This process's pairs: (errors, matches per pair, pictures)."""
+    errors, matches, pictures = [], [], []
+    if self.num_local == 0:
+      return errors, matches, pictures
+    for batch in self.loader:
+      arr = {k: jnp.asarray(batch[k])
+             for k in ('image0', 'image1', 'mask0', 'mask1', 'scale0', 'scale1')}
+      out = jax.device_get(self.forward(variables, arr['image0'][..., None],
+                                        arr['image1'][..., None], arr['mask0'], arr['mask1'],
+                                        arr['scale0'], arr['scale1']))
+      for b in range(out.valid.shape[0]):
+        v = out.valid[b]
+        k0, k1, conf = out.keypoints0[b][v], out.keypoints1[b][v], out.confidence[b][v]
+        matches.append(int(len(conf)))
+        errors.append(self._pair_error(batch, b, k0, k1))
+        if len(pictures) < self.config.eval.num_pictures:
+          pictures.append(visualize.draw_matches(batch['image0'][b], batch['image1'][b],
+                                                 k0 / batch['scale0'][b], k1 / batch['scale1'][b],
+                                                 conf))
+      if len(errors) >= self.num_local:
+        break
+    return errors[:self.num_local], matches[:self.num_local], pictures
+
+  def __call__(self, state: TrainState) -> tuple[dict, list[np.ndarray]]:
+    from xoftr_jax.evaluation import metrics as metrics_lib  # pylint: disable=g-import-not-at-top
+    variables = _local({'params': state.params, 'batch_stats': state.batch_stats})
+    errors, matches, pictures = self.local_errors(variables)
+    gathered = distributed.allgather_json({'errors': errors, 'matches': matches})
+    errors = [e for g in gathered for e in g['errors']]
+    matches = [m for g in gathered for m in g['matches']]
+    if self.config.eval.kind == 'homography':
+      thresholds, unit = metrics_lib.HOMOGRAPHY_AUC_THRESHOLDS, 'px'
+    else:
+      thresholds, unit = metrics_lib.POSE_AUC_THRESHOLDS, 'deg'
+    result = {f'{k}{unit}': 100.0 * v for k, v in metrics_lib.error_auc(errors, thresholds).items()}
+    result['matches_per_pair'] = float(np.mean(matches)) if matches else 0.0
+    result['num_pairs'] = len(errors)
+    return result, pictures
+
+
+# ----------------------------------------------------------------------------
+# Preemption and progress.
+# ----------------------------------------------------------------------------
+class _Preemption:
+  """SIGTERM -> save and stop. One process: a signal handler sets a flag. Several:
+  `jax.distributed`'s preemption service turns a SIGTERM on any process into a
+  sync step that every process reaches (`reached_preemption_sync_point`, called
+  every step)."""
+
+  def __init__(self):
+    self.multi = jax.process_count() > 1
+    self.requested = False
+    self.previous = None
+    if not self.multi and threading.current_thread() is threading.main_thread():
+      self.previous = signal.signal(signal.SIGTERM, self._handle)
+
+  def _handle(self, signum, frame):
+    del signum, frame
+    self.requested = True
+
+  def reached(self, step: int) -> bool:
+    if not self.multi:
+      return self.requested
+    from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+    try:
+      return multihost_utils.reached_preemption_sync_point(step)
+    except RuntimeError:   # the preemption service is turned off
+      return False
+
+  def close(self):
+    if self.previous is not None:
+      signal.signal(signal.SIGTERM, self.previous)
+
+
+@dataclasses.dataclass
+class _PendingMetrics:
+  """Metrics of the steps since the last read, still on device."""
+  steps: list = dataclasses.field(default_factory=list)
+  metrics: list = dataclasses.field(default_factory=list)
+
+  def add(self, step: int, metrics: dict):
+    self.steps.append(step)
+    self.metrics.append(metrics)
+
+  def read(self, where: str) -> dict | None:
+    """Waits for those steps, raises NonFiniteLossError at the first non-finite
+    loss or gradient, returns the last step's metrics as floats."""
+    host = jax.device_get(self.metrics)
+    for step, m in zip(self.steps, host):
+      if not (math.isfinite(float(m['loss'])) and math.isfinite(float(m['grad_norm']))):
+        raise NonFiniteLossError(
+            f'non-finite loss {float(m["loss"])} (gradient norm {float(m["grad_norm"])}) at step '
+            f'{step}: stopping; the last good checkpoint {where}')
+    self.steps, self.metrics = [], []
+    return {k: float(v) for k, v in host[-1].items()} if host else None
 
 
 # ----------------------------------------------------------------------------
@@ -277,9 +511,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
   # ---- Logging.
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
-  writer = _summary_writer(workdir)
-  if jax.process_index() == 0:
-    (workdir / 'config.json').write_text(config.to_json(indent=2))
+  first_process = jax.process_index() == 0
 
   # ---- Mesh.
   mesh = distributed.make_mesh()
@@ -290,100 +522,127 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
 
   # ---- Input pipeline (this process's shard).
   train_loader = data_lib.build_train_loader(config.data.train, local_batch)
+  worker_count = config.data.train.worker_count
   steps_per_epoch = train_loader.steps_per_epoch
   total_steps = config.total_steps or config.num_epochs * steps_per_epoch
   eval_every = config.eval.every_steps or steps_per_epoch
   keys = batch_keys(config)
+  if config.eval.kind != 'none' and config.objective != 'matching':
+    raise ValueError(f'config.eval.kind={config.eval.kind!r} needs the matching objective')
 
   # ---- Model and optimiser.
   net, init_variables = build_model(config)
   tx, schedule = optimizer.build_optimizer(config.optim, config.batch_size, steps_per_epoch)
-  rng = jax.random.PRNGKey(config.seed)
-  init_rng, state_rng = jax.random.split(rng)
 
-  # ---- State, created replicated.
-  replicated = distributed.replicated(mesh)
-
-  variables = init_variables(net, init_rng)
-  if config.init_from:
-    variables = load_initial_variables(config.init_from, variables)
-  state = TrainState(step=jnp.zeros((), jnp.int32), params=variables['params'],
-                     batch_stats=variables.get('batch_stats', {}),
-                     opt_state=tx.init(variables['params']), rng=state_rng)
-  state = jax.device_put(state, replicated)
-
-  # ---- Update step.
-  train_step = jax.jit(make_train_step(config, net, tx),
-                       in_shardings=(replicated, distributed.data_sharding(mesh)),
-                       out_shardings=(replicated, replicated), donate_argnums=0)
-
-  # MIM pictures (masked input | reconstruction | target) at every evaluation interval.
-  mim_forward = None
-  if config.objective == 'pretrain' and writer is not None:
-    compute = loss_fn(config, net)
-    mim_forward = jax.jit(lambda st, b: compute(st.params, st.batch_stats, b, st.rng)[1][2])
+  # ---- State, created sharded.
+  create_state = make_create_state(net, init_variables, tx, config.seed)
+  shapes = jax.eval_shape(create_state)
+  shardings = distributed.state_shardings(shapes, mesh)
+  abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+                          shapes, shardings)
 
   # ---- Checkpoints: resume from the latest.
   latest, best = _checkpoint_managers(workdir, config)
-  iterator = iter(train_loader)
-  start = 0
-  if latest.latest_step() is not None:
-    start = latest.latest_step()
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding),
-                            state)
+  start = latest.latest_step() or 0
+  iterator_state = None
+  if start:
     restored = latest.restore(start, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore()))
     state = restored['state']
-    iterator.set_state(restored['data'])
+    iterator_state = iterator_state_to_restore(restored['data'], worker_count)
     tqdm.tqdm.write(f'resumed from step {start} in {workdir}')
+  else:
+    state = jax.jit(create_state, out_shardings=shardings)()
+    if config.init_from:
+      state = place_initial_variables(config.init_from, state)
+  if start >= total_steps:
+    tqdm.tqdm.write(f'nothing to do: the latest checkpoint (step {start}) is at total_steps '
+                    f'{total_steps}')
+    latest.close()
+    if best is not None:
+      best.close()
+    return {'step': start, 'state': state, 'history': []}
+  iterator = iter(train_loader)
+  if iterator_state is not None:
+    iterator.set_state(iterator_state)
+  writer = _summary_writer(workdir)
+  if first_process:
+    (workdir / 'config.json').write_text(config.to_json(indent=2))
 
-  # ---- Evaluation data.
-  eval_loader = None
-  if config.eval.kind != 'none' and config.objective != 'matching':
-    raise ValueError(f'config.eval.kind={config.eval.kind!r} needs the matching objective')
-  if config.eval.kind != 'none' and 'val' in config.data and jax.process_index() == 0:
-    eval_loader = data_lib.build_eval_loader(config.data.val, 1, process_index=0, process_count=1,
-                                             worker_count=0)
+  # ---- Update step.
+  train_step = jax.jit(make_train_step(config, net, tx),
+                       in_shardings=(shardings, distributed.data_sharding(mesh)),
+                       out_shardings=(shardings, distributed.replicated(mesh)), donate_argnums=0)
+  # MIM pictures (masked input | reconstruction | target) at every evaluation interval.
+  mim_forward = None
+  if config.objective == 'pretrain':
+    mim_forward = make_mim_picture_forward(config, net, shardings, mesh)
+
+  # ---- Evaluation (every process).
+  evaluator = None
+  if config.eval.kind != 'none' and 'val' in config.data:
+    evaluator = Evaluator(config, net, config.data.val)
 
   # ---- Loop.
-  last_metrics, history, t_log, n_log = {}, [], time.perf_counter(), 0
+  def next_batch():
+    local = next(iterator)
+    return local, distributed.global_batch({k: local[k] for k in keys if k in local}, mesh)
+
+  preemption = _Preemption()
+  pending = _PendingMetrics()
+  last_metrics, history, step = {}, [], start
+  where = lambda: f'(step {latest.latest_step()}) is kept in {workdir / "checkpoints"}'
+  local, batch = next_batch()
+  t0 = time.perf_counter()
+  compiled_step = train_step.lower(state, batch).compile()
+  compile_seconds = time.perf_counter() - t0
+  tqdm.tqdm.write(f'compiled the update step in {compile_seconds:.1f} s')
+  distributed.barrier('compiled')   # the first step's collectives start together
   bar = tqdm.tqdm(total=total_steps, initial=start, desc='train', unit='step',
-                  disable=jax.process_index() != 0, dynamic_ncols=True)
-  step = start
+                  disable=not first_process, dynamic_ncols=True)
+  t_log, n_log, t_other = time.perf_counter(), 0, 0.0   # t_other: evaluation time since the log
+  preempted, previous = False, None
   try:
     while step < total_steps:
-      local = next(iterator)
-      state, metrics = train_step(state, distributed.global_batch(
-          {k: local[k] for k in keys if k in local}, mesh))
+      state, metrics = compiled_step(state, batch)   # dispatched: runs while the host goes on
       step += 1
-      loss = float(metrics['loss'])
-      if not math.isfinite(loss):
-        raise NonFiniteLossError(
-            f'non-finite loss {loss} at step {step}: stopping; the last good checkpoint '
-            f'(step {latest.latest_step()}) is kept in {workdir / "checkpoints"}')
+      pending.add(step, metrics)
+      iter_state = iterator.get_state()              # after `step` batches
+      step_local = local
+      if step < total_steps:                         # the next batch, during the step
+        local, batch = next_batch()
+      if previous is not None:                       # at most this step and the next in flight
+        jax.block_until_ready(previous)              # (bounds the batches held on device)
+      previous = metrics['loss']
       bar.update(1)
       n_log += 1
+      is_eval = step % eval_every == 0 or step == total_steps
+      is_save = step % config.checkpoint_every_steps == 0 or step == total_steps
+      preempted = preemption.reached(step)
       if step % config.log_every_steps == 0 or step == total_steps:
-        host = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        host = pending.read(where())
         host['learning_rate'] = float(schedule(step - 1))
-        host['examples_per_second'] = n_log * config.batch_size / (time.perf_counter() - t_log)
-        t_log, n_log = time.perf_counter(), 0
+        host['examples_per_second'] = n_log * config.batch_size / (
+            time.perf_counter() - t_log - t_other)   # training time only
+        t_log, n_log, t_other = time.perf_counter(), 0, 0.0
         bar.set_postfix(loss=f"{host['loss']:.4f}")
         if writer:
           for k, v in host.items():
             writer.add_scalar(f'train/{k}', v, step)
         last_metrics = host
         history.append({'step': step, **host})
-      save = step % config.checkpoint_every_steps == 0 or step == total_steps
-      if mim_forward is not None and (step % eval_every == 0 or step == total_steps):
-        aux = mim_forward(state, distributed.global_batch({k: local[k] for k in keys if k in local},
-                                                          mesh))
-        _log_mim_picture(writer, aux, np.asarray(local['image0_norm'][0]),
-                         config.model.resolution[0], step)
-      if eval_loader is not None and (step % eval_every == 0 or step == total_steps):
-        variables = _local({'params': state.params, 'batch_stats': state.batch_stats})
-        result, pictures = evaluate(config, net, variables, eval_loader,
-                                    config.eval.max_pairs)
+      if is_eval or is_save or preempted:
+        pending.read(where())                        # never save or evaluate a bad state
+      t_eval = time.perf_counter()
+      if mim_forward is not None and is_eval:
+        distributed.barrier('mim_picture')
+        out = mim_forward(state, distributed.global_batch(
+            {k: step_local[k] for k in keys if k in step_local}, mesh))
+        if writer:
+          _log_mim_picture(writer, out, np.asarray(step_local['image0_norm'][0]),
+                           config.model.resolution[0], step)
+      if evaluator is not None and is_eval:
+        result, pictures = evaluator(state)
         if writer:
           for k, v in result.items():
             writer.add_scalar(f"val/{k.replace('@', '_')}", v, step)
@@ -391,15 +650,29 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
             _add_picture(writer, f'val/matches_{n}', pic, step)
         last_metrics.update({f'val/{k}': v for k, v in result.items()})
         if best is not None and config.eval.best_metric in result:
-          _save(best, step, state, iterator, metrics={config.eval.best_metric: result[config.eval.best_metric]})
-      if save:
-        _save(latest, step, state, iterator)
+          _save(best, step, state, data_state(iter_state, worker_count),
+                metrics={config.eval.best_metric: result[config.eval.best_metric]})
+      if is_eval:   # the bar's rate and ETA count training steps only
+        spent = time.perf_counter() - t_eval
+        t_other += spent
+        if not bar.disable:
+          bar.start_t += spent
+          bar.last_print_t += spent
+      if is_save or preempted:
+        _save(latest, step, state, data_state(iter_state, worker_count))
+      if preempted:
+        tqdm.tqdm.write(f'SIGTERM: saved step {step} in {workdir / "checkpoints"}, stopping')
+        break
   finally:
+    preemption.close()
     bar.close()
     latest.wait_until_finished()
     if best is not None:
       best.wait_until_finished()
     if writer:
       writer.flush()
-  return {'step': step, 'state': state, 'history': history, **last_metrics}
-
+  result = {'step': step, 'state': state, 'history': history, 'compile_seconds': compile_seconds,
+            **last_metrics}
+  if preempted:
+    result['preempted'] = True
+  return result
