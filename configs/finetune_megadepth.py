@@ -17,6 +17,8 @@ def get_config():
   config = xoftr_default.get_config()
   training_common.add_training_fields(config, objective='matching')
   config.data = data_presets.get_config('megadepth_vistir')
+  # Per process (one per GPU host); the official runs use 16 torch workers per GPU.
+  config.data.train.worker_count = 8
   config.batch_size = 16
   config.num_epochs = 30
   config.optim.canonical_lr = 8e-3

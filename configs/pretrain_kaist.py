@@ -13,6 +13,8 @@ def get_config():
   config = xoftr_default.get_config()
   training_common.add_training_fields(config, objective='pretrain')
   config.data = data_presets.get_config('kaist_pretrain')
+  # Per process (one per GPU host); the official runs use 16 torch workers per GPU.
+  config.data.train.worker_count = 8
   config.batch_size = 4
   config.num_epochs = 15
   config.optim.canonical_lr = 4e-3
