@@ -435,33 +435,6 @@ def _chunked_windows(mdl: XoFTR, windows, coarse: cm.CoarseMatches, chunk: int, 
   return flat(out0), flat(out1)
 
 
-def _chunked_windows(mdl: XoFTR, windows, coarse: cm.CoarseMatches, chunk: int, shape):
-  """`windows(mdl, i_ids, j_ids)` over the used slots only, `chunk` slots per pair at a time.
-
-  Valid slots come first in every pair (`keep_top_k`), so a `while_loop` runs
-  `ceil(max_b valid_b / chunk)` chunks: the fine-stage cost follows the number
-  of matches, not `K`. Unused slots hold zero features (their fine outputs
-  are meaningless and masked by `valid`). shape: `(WW, D0)` of one window.
-  """
-  b, k = coarse.i_ids.shape
-  num_chunks = -(-jnp.max(jnp.sum(coarse.valid, axis=1)) // chunk)
-  zeros = jnp.zeros((b, k) + tuple(shape), jnp.float32)
-
-  def body(mdl, carry):
-    n, out0, out1 = carry
-    start = jnp.minimum(n * chunk, k - chunk)   # the last chunk may overlap the one before
-    take = lambda a: jax.lax.dynamic_slice_in_dim(a, start, chunk, axis=1)
-    put = lambda out, f: jax.lax.dynamic_update_slice_in_dim(
-        out, f.reshape((b, chunk) + f.shape[1:]), start, axis=1)
-    f0, f1 = windows(mdl, take(coarse.i_ids), take(coarse.j_ids))
-    return n + 1, put(out0, f0), put(out1, f1)
-
-  _, out0, out1 = nn.while_loop(lambda mdl, carry: carry[0] < num_chunks, body, mdl,
-                                (jnp.int32(0), zeros, zeros))
-  flat = lambda a: a.reshape((b * k,) + a.shape[2:])
-  return flat(out0), flat(out1)
-
-
 def build(config: ml_collections.ConfigDict) -> XoFTR:
   """The model for a full config (`configs/*.py`), or for its `model` node."""
   model_cfg = config.model if 'model' in config else config
