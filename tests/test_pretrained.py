@@ -65,7 +65,9 @@ def test_square_padding_feeds_the_model_as_training_does(shipped):
     masks.append(io.pad_bottom_right(np.ones(x.shape[1:3], bool), size)[None, ::8, ::8])
     scales.append(scale)
   out = shipped.net.apply(shipped.variables, *images, *masks, *scales)
-  valid = np.asarray(out.valid[0])
+  # The API drops matches with a keypoint outside its image (they come from the padding).
+  valid = (np.asarray(out.valid[0]) & api.inside(np.asarray(out.keypoints0[0]), visible.shape) &
+           api.inside(np.asarray(out.keypoints1[0]), thermal.shape))
   assert valid.sum() == len(got['keypoints0']) > 100
   np.testing.assert_allclose(got['keypoints0'], np.asarray(out.keypoints0[0])[valid], atol=1e-3)
   np.testing.assert_allclose(got['keypoints1'], np.asarray(out.keypoints1[0])[valid], atol=1e-3)
@@ -74,7 +76,8 @@ def test_square_padding_feeds_the_model_as_training_does(shipped):
 def test_overrides_apply_to_the_stored_config_and_the_file_is_parsed_once(shipped, monkeypatch):
   reads = []   # checkpoint.load calls; pretrained.path() also hashes the file, on purpose
   load = checkpoint.load
-  monkeypatch.setattr(checkpoint, 'load', lambda path: reads.append(path) or load(path))
+  monkeypatch.setattr(checkpoint, 'load',
+                      lambda path, *args: reads.append(path) or load(path, *args))
   matcher = api.Matcher.from_checkpoint(overrides={'preprocess.resize': 256,
                                                    'model.match_coarse.thr': 0.5})
   assert len(reads) == 1
@@ -117,4 +120,4 @@ def test_cli_defaults_to_the_shipped_weights(tmp_path, capsys):
   error = float(out.split('corner error ')[1].split(' px')[0])
   assert error < MAX_CORNER_ERROR, out
   assert cli.main(['demo', '--image', str(tmp_path / 'missing.jpg')]) == 2
-  assert 'cannot read image' in capsys.readouterr().err
+  assert 'does not exist' in capsys.readouterr().err
