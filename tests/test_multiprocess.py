@@ -17,6 +17,7 @@ programs only).
 """
 import json
 import os
+import pathlib
 import re
 import signal
 import socket
@@ -51,16 +52,20 @@ def _flags(root, workdir, config, steps):
   return flags
 
 
-def _start(flags, cache_dir):
-  """Both processes of one run -> [Popen, Popen]."""
+def _start(flags, cache_dir, log_prefix):
+  """Both processes of one run -> [Popen, Popen]; their output goes to `log_prefix`.{0,1}.log."""
   port = _free_port()
   env = dict(os.environ, JAX_PLATFORMS='cpu', JAX_COORDINATOR_ADDRESS=f'127.0.0.1:{port}',
              JAX_NUM_PROCESSES='2', XLA_FLAGS=FAST_COMPILE, JAX_COMPILATION_CACHE_DIR=str(cache_dir),
              PYTHONUNBUFFERED='1')
-  return [subprocess.Popen([sys.executable, str(REPO / 'train.py'), *flags], cwd=REPO,
-                           env=dict(env, JAX_PROCESS_ID=str(i)), stdout=subprocess.PIPE,
-                           stderr=subprocess.STDOUT, text=True, start_new_session=True)
-          for i in range(2)]
+  procs = []
+  for i in range(2):
+    with open(f'{log_prefix}.{i}.log', 'w') as log:
+      procs.append(subprocess.Popen([sys.executable, str(REPO / 'train.py'), *flags], cwd=REPO,
+                                    env=dict(env, JAX_PROCESS_ID=str(i)), stdout=log,
+                                    stderr=subprocess.STDOUT, start_new_session=True))
+    procs[-1].log = f'{log_prefix}.{i}.log'
+  return procs
 
 
 def _finish(runs: dict) -> dict:
@@ -73,7 +78,10 @@ def _finish(runs: dict) -> dict:
     for p in ps:
       if p.poll() is None:
         os.killpg(p.pid, signal.SIGKILL)   # its own session: the process and its children
-  outputs = {name: [p.communicate()[0] for p in ps] for name, ps in runs.items()}
+  for ps in runs.values():
+    for p in ps:
+      p.wait()
+  outputs = {name: [pathlib.Path(p.log).read_text() for p in ps] for name, ps in runs.items()}
   assert not hung, f'{hung} did not finish in {TIMEOUT_S} s (deadlock?):\n' + '\n'.join(
       f'--- {name} process {i}\n{out[-3000:]}' for name in hung for i, out in
       enumerate(outputs[name]))
@@ -92,8 +100,8 @@ def test_two_processes_train_validate_picture_and_resume(tmp_path):
   root = write_pairs(tmp_path / 'pairs')
   cache = tmp_path / 'xla_cache'
   configs = {'matching': 'configs/cpu_smoke.py', 'mim': 'configs/cpu_smoke.py:pretrain'}
-  first = _finish({name: _start(_flags(root, tmp_path / name, config, 2), cache)
-                   for name, config in configs.items()})
+  first = _finish({name: _start(_flags(root, tmp_path / name, config, 2), cache,
+                                tmp_path / f'{name}_first') for name, config in configs.items()})
   for name, (out0, out1) in first.items():
     a, b = _finished(out0), _finished(out1)
     assert a['step'] == b['step'] == '2', (name, a, b)
@@ -108,8 +116,8 @@ def test_two_processes_train_validate_picture_and_resume(tmp_path):
             for name in configs}
   assert b'val/matches_0' in events['matching'] and b'train/mim_image0' in events['mim']
 
-  again = _finish({name: _start(_flags(root, tmp_path / name, config, 3), cache)
-                   for name, config in configs.items()})
+  again = _finish({name: _start(_flags(root, tmp_path / name, config, 3), cache,
+                                tmp_path / f'{name}_resumed') for name, config in configs.items()})
   for name, (out0, out1) in again.items():
     assert 'resumed from step 2' in out0 and 'resumed from step 2' in out1, (name, out0[-2000:])
     a, b = _finished(out0), _finished(out1)

@@ -213,16 +213,20 @@ def _log_mim_picture(writer, out, target: np.ndarray, stride: int, step: int) ->
 # Checkpoints.
 # ----------------------------------------------------------------------------
 def _checkpoint_managers(workdir: pathlib.Path, config):
+  """The latest and the best checkpoints. Both may save the same step at once: their
+  barriers (several processes) need their own names."""
+  barriers = lambda name: ocp.options.MultiprocessingOptions(barrier_sync_key_prefix=name)
   latest = ocp.CheckpointManager(
       workdir / 'checkpoints', item_names=('state', 'data'),
-      options=ocp.CheckpointManagerOptions(max_to_keep=config.keep_checkpoints, create=True))
+      options=ocp.CheckpointManagerOptions(max_to_keep=config.keep_checkpoints, create=True,
+                                           multiprocessing_options=barriers('latest')))
   best = None
   if config.eval.best_metric:
     best = ocp.CheckpointManager(
         workdir / 'best', item_names=('state', 'data'),
         options=ocp.CheckpointManagerOptions(
             max_to_keep=1, create=True, best_fn=lambda m: m[config.eval.best_metric],
-            best_mode='max'))
+            best_mode='max', multiprocessing_options=barriers('best')))
   return latest, best
 
 
