@@ -35,29 +35,56 @@ from xoftr_jax.configs import data_presets, xoftr_tiny_roadscene
 SHARED_DATA = xoftr_tiny_roadscene.SHARED_DATA
 SIZE = xoftr_tiny_roadscene.SIZE
 _NO_ROTATION = dict(rotation_deg=(0.0, 0.0))
-GEOMETRY = {
-    'identity': dict(weight=0.12, scale=(1.0, 1.0), perspective=(0.0, 0.0), **_NO_ROTATION),
-    'near_identity': dict(weight=0.12, scale=(0.93, 1.07), perspective=(-0.03, 0.03),
-                          rotation_deg=(-4.0, 4.0), shift=(-0.04, 0.04)),
-    'centred': dict(weight=0.2),
-    'origin_perspective': dict(weight=0.14, perspective_at='origin'),
-    'zoom': dict(weight=0.24, scale=(0.5, 2.0), log_scale=True, perspective=(-0.08, 0.08),
-                 anchor0=(0.2, 0.8), anchor1=(0.3, 0.7)),
-    'translation': dict(weight=0.18, scale=(0.9, 1.1), perspective=(-0.05, 0.05),
-                        rotation_deg=(-8.0, 8.0), shift=(-0.3, 0.3)),
+
+
+def _geometry(paper: float, zoom: tuple[float, float]) -> dict:
+  """The mixture of homography families: `paper` is the weight of stage 1's family."""
+  rest = (1.0 - paper) / 0.8
+  return {
+      'identity': dict(weight=0.12 * rest, scale=(1.0, 1.0), perspective=(0.0, 0.0),
+                       **_NO_ROTATION),
+      'near_identity': dict(weight=0.12 * rest, scale=(0.93, 1.07), perspective=(-0.03, 0.03),
+                            rotation_deg=(-4.0, 4.0), shift=(-0.04, 0.04)),
+      'centred': dict(weight=paper),
+      'origin_perspective': dict(weight=0.14 * rest, perspective_at='origin'),
+      'zoom': dict(weight=0.24 * rest, scale=zoom, log_scale=True, perspective=(-0.08, 0.08),
+                   anchor0=(0.2, 0.8), anchor1=(0.3, 0.7)),
+      'translation': dict(weight=0.18 * rest, scale=(0.9, 1.1), perspective=(-0.05, 0.05),
+                          rotation_deg=(-8.0, 8.0), shift=(-0.3, 0.3)),
+  }
+
+
+# The two recipes (`--config configs/xoftr_tiny_general.py:<variant>`):
+# * broad: the first run (paper family 20%, zoom 0.5-2x, 8% negatives, unmatched
+#   weight 4, lr 5e-4 at batch 4);
+# * conservative: the model card's next ablations at once, to keep stage 1's
+#   accuracy on the paper's family: that family at 40%, zoom 0.7-1.4x (no
+#   one-to-four cells), 4% negatives, unmatched weight 1, polarity inversion
+#   15%, lr 2e-4 at batch 4.
+VARIANTS = {
+    'broad': dict(paper=0.2, zoom=(0.5, 2.0), negative_prob=0.08, thermal_invert_prob=0.3,
+                  unmatched_weight=4.0, canonical_lr=8e-3),
+    'conservative': dict(paper=0.4, zoom=(0.7, 1.4), negative_prob=0.04,
+                         thermal_invert_prob=0.15, unmatched_weight=1.0, canonical_lr=3.2e-3),
 }
-AUGMENT = dict(geometry=GEOMETRY, photometric=True, thermal_invert_prob=0.3, negative_prob=0.08)
 
 
-def get_config():
+def get_config(variant: str = 'broad'):
+  if variant not in VARIANTS:
+    raise ValueError(f'unknown variant {variant!r} of xoftr_tiny_general; '
+                     f'choose one of {sorted(VARIANTS)}')
+  v = VARIANTS[variant]
+  geometry = _geometry(v['paper'], v['zoom'])
+  augment = dict(geometry=geometry, photometric=True,
+                 thermal_invert_prob=v['thermal_invert_prob'], negative_prob=v['negative_prob'])
   config = xoftr_tiny_roadscene.get_config()
   # Stage 1's last step: the shipped file (bit-identical to runs/tiny's step 7000).
   config.init_from = 'xoftr_jax/weights/xoftr_tiny_roadscene.npz'
   config.total_steps = 1100
   config.seed = 1
-  config.loss.coarse_unmatched_weight = 4.0
+  config.loss.coarse_unmatched_weight = v['unmatched_weight']
   optim = config.optim
-  optim.canonical_lr = 8e-3            # true lr 5e-4 at batch 4, half of stage 1's start
+  optim.canonical_lr = v['canonical_lr']   # true lr = canonical * batch 4 / 64
   optim.warmup_step = 100
   optim.warmup_ratio = 0.1
   optim.milestones = (5, 8)            # epochs of 123 steps: halve at steps 615 and 984
@@ -68,7 +95,7 @@ def get_config():
       f'{SHARED_DATA}/metu_vistir_samples', include='*/*/thermal/*')
   train.sources.metu_thermal.update(augment=None, name='metu_thermal', resize=SIZE)
   for source in train.sources.values():
-    source.update(AUGMENT)
+    source.update(augment)
   for source in config.data.val.sources.values():
-    source.geometry = GEOMETRY
+    source.geometry = geometry
   return config

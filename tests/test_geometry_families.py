@@ -178,21 +178,25 @@ def test_unmatched_loss_pushes_only_cells_without_correspondence():
   np.testing.assert_allclose(masked, expected, rtol=1e-5)
 
 
-def test_general_config_builds_its_sources(data_dir):
+@pytest.mark.parametrize('variant', ['broad', 'conservative'])
+def test_general_config_builds_its_sources(data_dir, variant):
   """configs/xoftr_tiny_general.py: every family, augmentation and negative reaches the examples."""
   if not (data_dir / 'roadscene').exists():
     pytest.skip(f'{data_dir / "roadscene"} is absent')
   from xoftr_jax import data as data_lib
   from xoftr_jax.configs import xoftr_tiny_general
-  config = xoftr_tiny_general.get_config()
+  config = xoftr_tiny_general.get_config(variant)
+  recipe = xoftr_tiny_general.VARIANTS[variant]
   for source in config.data.train.sources.values():
     source.root = str(data_dir / source.root.split('../shared/data/')[-1])
   source = data_lib.build_source(config.data.train)
   assert {s.name for s in source.sources} == {'metu_thermal', 'metu_vistir_samples', 'roadscene',
                                               'roadscene_pseudo'}
   first = source.sources[0]
-  assert len(first.families) == len(xoftr_tiny_general.GEOMETRY)
-  assert first.pair_augment.negative_prob == 0.08 and first.pair_augment.photometric is not None
+  assert len(first.families) == 6
+  assert first.pair_augment.negative_prob == recipe['negative_prob']
+  assert first.pair_augment.photometric is not None
+  assert config.loss.coarse_unmatched_weight == recipe['unmatched_weight']
   examples = [source.load(i, np.random.default_rng(i)) for i in range(0, len(source), 40)]
   negatives = [e for e in examples if e['H_0to1'][0, 2] >= sources.NO_OVERLAP_SHIFT * 100]
   assert all(e['image0'].shape == (320, 320) for e in examples) and len(negatives) < len(examples)
