@@ -55,7 +55,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from xoftr_jax import checkpoint, config_utils, model as model_lib, pretrained
+from xoftr_jax import checkpoint, config_utils, model as model_lib, pretrained, runtime
 from xoftr_jax.data import io
 
 log = logging.getLogger(__name__)
@@ -202,7 +202,7 @@ class Matcher:
     self._forward = jax.jit(
         lambda v, a, b, s0, s1, n0, n1, m0, m1, k: self.net.apply(
             v, a, b, m0, m1, scale0=s0, scale1=s1, size0=n0, size1=n1, max_matches=k),
-        static_argnums=9, compiler_options=model_lib.compiler_options())
+        static_argnums=9, compiler_options=runtime.compiler_options())
     self._compiled = {}
 
   @property
@@ -250,7 +250,7 @@ class Matcher:
     if key not in self._compiled:
       self.check_memory(shape0, shape1, k)
       self._compiled[key] = self._forward.lower(self.variables, *args, k).compile()
-      model_lib.release_compile_memory()
+      runtime.release_compile_memory()
     return self._compiled[key](self.variables, *args)
 
   @classmethod

@@ -28,17 +28,12 @@ import ml_collections
 
 from xoftr_jax import coarse_matching as cm
 from xoftr_jax import fine_matching as fm
-from xoftr_jax import layers, runtime
+from xoftr_jax import layers
 from xoftr_jax.backbone import ResNet82, normalize_image
 from xoftr_jax.coarse_transformer import LocalFeatureTransformer
 from xoftr_jax.fine_matching import FineMatches, FineSubMatching, FineTrainMatches
 from xoftr_jax.fine_process import FineProcess
 from xoftr_jax.position_encoding import sine_position_encoding
-
-# Process settings live in `runtime`; these two names stay reachable here for the
-# callers written against the model module (the API).
-compiler_options = runtime.compiler_options
-release_compile_memory = runtime.release_compile_memory
 
 
 @flax.struct.dataclass
