@@ -428,7 +428,7 @@ class Evaluator:
         if len(pictures) < self.config.eval.num_pictures:
           pictures.append(visualize.draw_matches(batch['image0'][b], batch['image1'][b],
                                                  k0 / batch['scale0'][b], k1 / batch['scale1'][b],
-                                                 conf))
+                                                 conf, order='bgr'))   # _add_picture takes BGR
       if len(errors) >= self.num_local:
         break
     return errors[:self.num_local], matches[:self.num_local], pictures
