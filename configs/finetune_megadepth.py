@@ -28,6 +28,7 @@ def get_config():
   config.optim.milestones = (8, 12, 16, 20, 24, 30, 36, 42)
   config.model.match_coarse.train_coarse_percent = 0.3
   config.init_from = 'runs/pretrain'   # a MIM run dir, project .npz or official .ckpt
+  config.init_dont_load = training_common.FROM_MIM_DONT_LOAD
   config.eval.kind = 'pose'
   config.eval.best_metric = 'auc@10deg'
   return config

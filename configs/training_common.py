@@ -1,6 +1,13 @@
 """Training fields shared by the run configs (train.py); official values by default."""
 import ml_collections
 
+# init_dont_load for fine-tuning from MIM pretraining (a MIM run, or the official
+# XoFTR_Pretrain .ckpt): the matching heads are not in the MIM model (they keep
+# their initialisation) and its mask tokens and reconstruction head are not in
+# the matcher (dropped). Everything else must load, with its shape.
+FROM_MIM_DONT_LOAD = ('params/coarse_matching/.*', 'params/fine_matching/.*',
+                      'params/mask_token_[cmf]', 'params/out_proj/.*')
+
 
 def add_training_fields(config: ml_collections.ConfigDict, objective: str) -> ml_collections.ConfigDict:
   """Adds `objective`, `optim`, the loop/checkpoint/eval settings to a model config."""
@@ -10,6 +17,10 @@ def add_training_fields(config: ml_collections.ConfigDict, objective: str) -> ml
   config.num_epochs = 30
   config.total_steps = 0                # > 0 stops there instead (smoke runs, benchmarks)
   config.init_from = ''                 # orbax workdir / .npz / official .ckpt to start from
+  # Regular expressions of '/'-joined variable paths ('params/coarse_matching/.*')
+  # that init_from does not load: kept at their initialisation (model) or dropped
+  # (file). Every other variable missing, extra or mis-shaped is an error.
+  config.init_dont_load = ()
 
   optim = config.optim = ml_collections.ConfigDict()
   optim.name = 'adamw'

@@ -148,6 +148,62 @@ def test_other_architecture_is_named(fixtures_dir, small):
     checkpoint.read_weights(fixtures_dir / 'xoftr_small_random.ckpt', default)
 
 
+def test_merge_is_strict_but_for_dont_load():
+  """One merge for every loaded file: each missing, extra or mis-shaped leaf is named
+  by its Flax path unless a dont_load pattern matches it; kept leaves are the template's."""
+  init = {'params': {'a': {'kernel': np.zeros((2, 3), np.float32)},
+                     'head': {'kernel': np.full((3, 1), 7, np.float32)}},
+          'batch_stats': {'bn': {'mean': np.zeros(3, np.float32)}}}
+  loaded = {'params': {'a': {'kernel': np.ones((2, 3), np.float64)},
+                       'mask_token_c': np.ones(3, np.float32)},
+            'batch_stats': {'bn': {'mean': np.ones(3, np.float32)}}}
+  with pytest.raises(checkpoint.CheckpointError) as err:
+    checkpoint.merge_variables(loaded, init, source='run')
+  msg = str(err.value)
+  assert 'missing keys (1): params/head/kernel' in msg
+  assert 'unexpected keys (1): params/mask_token_c' in msg and 'XoFTR_Pretrain' in msg
+  merged = checkpoint.merge_variables(loaded, init, ('params/head/.*', 'params/mask_token_.'))
+  assert merged['params']['head']['kernel'] is init['params']['head']['kernel']   # kept
+  assert merged['params']['a']['kernel'].dtype == np.float32                      # template dtype
+  np.testing.assert_array_equal(merged['batch_stats']['bn']['mean'], 1.0)
+  assert 'mask_token_c' not in merged['params']                                   # dropped
+  flat = {('params', 'a', 'kernel'): np.ones((3, 2), np.float32),                  # flat keys
+          ('params', 'head', 'kernel'): np.ones((3, 1), np.float32),
+          ('batch_stats', 'bn', 'mean'): np.ones(3, np.float32)}
+  with pytest.raises(checkpoint.CheckpointError, match=r'params/a/kernel: checkpoint \(3, 2\) '
+                     r'vs model \(2, 3\)'):
+    checkpoint.merge_variables(flat, init)
+  with pytest.raises(checkpoint.CheckpointError, match=r'match no key \(1\): params/heads/\.\*'):
+    checkpoint.merge_variables(loaded, init, ('params/heads/.*', 'params/mask_token_.'))
+  with pytest.raises(TypeError, match='sequence of regular expressions'):
+    checkpoint.merge_variables(loaded, init, 'params/head/.*')
+  nan = {**flat, ('params', 'a', 'kernel'): np.full((2, 3), np.nan, np.float32)}
+  with pytest.raises(checkpoint.CheckpointError, match='params/a/kernel holds NaN'):
+    checkpoint.merge_variables(nan, init)
+
+
+def test_official_mim_checkpoint_into_the_matcher_needs_dont_load(fixtures_dir, small):
+  """Fine-tuning from the official XoFTR_Pretrain .ckpt: strict, naming PyTorch keys, until
+  the MIM-only and matching-only variables are listed (configs/training_common.py)."""
+  from xoftr_jax import mim
+  from xoftr_jax.configs import training_common
+  _, template, _ = small
+  path = fixtures_dir / 'xoftr_small_pretrain_random.ckpt'
+  with pytest.raises(checkpoint.CheckpointError) as err:
+    checkpoint.read_weights(path, template)
+  msg = str(err.value)
+  assert 'missing keys (5): coarse_matching.final_proj.bias; coarse_matching.final_proj.weight' in msg
+  assert 'unexpected keys (5):' in msg and 'mask_token_c' in msg and 'out_proj.weight' in msg
+  loaded = checkpoint.read_weights(path, template, dont_load=training_common.FROM_MIM_DONT_LOAD)
+  assert loaded['params']['coarse_matching']['final_proj']['kernel'] is (
+      template['params']['coarse_matching']['final_proj']['kernel'])
+  pretrain = mim.read_weights(path, mim.build(config_utils.load_config('xoftr_small')))
+  np.testing.assert_array_equal(loaded['params']['backbone']['conv1']['kernel'],
+                                pretrain['params']['backbone']['conv1']['kernel'])
+  np.testing.assert_array_equal(loaded['batch_stats']['fine_process']['conv_merge_2']['var'],
+                                pretrain['batch_stats']['fine_process']['conv_merge_2']['var'])
+
+
 def test_own_format_round_trip_and_convert_tool(fixtures_dir, small, tmp_path, load_tool):
   _, template, state = small
   v = checkpoint.from_torch_state_dict(state, template)

@@ -136,19 +136,31 @@ def test_pretraining_end_to_end(pairs, tmp_path):
   assert result['step'] == 2 and np.isfinite(result['loss']) and result['loss0'] > 0
   assert (tmp_path / 'mim' / 'checkpoints' / '2').is_dir()
   assert list((tmp_path / 'mim' / 'tensorboard').glob('events.out.tfevents.*'))
-  # Fine-tuning starts from the MIM run: the shared parameters come over, the
-  # matching heads (absent from the MIM model) keep their initialisation.
-  from xoftr_jax import model as model_lib
-  matcher = model_lib.build(smoke_config(pairs))
-  template = model_lib.variable_shapes(matcher)
-  loaded = training.load_initial_variables(tmp_path / 'mim', template)
+  # Fine-tuning starts from the MIM run (init_from), merged strictly: the MIM-only and
+  # matching-only variables must be named (init_dont_load); the shared ones come over,
+  # placed in the state's shardings, and the matching heads keep their initialisation.
+  from xoftr_jax import checkpoint, distributed, optimizer
+  from xoftr_jax.configs import training_common
+  config = smoke_config(pairs, init_from=str(tmp_path / 'mim'))
+  net, init = training.build_model(config)
+  tx, _ = optimizer.build_optimizer(config.optim, 2, 10)
+  create = training.make_create_state(net, init, tx, config.seed)
+  shardings = distributed.state_shardings(jax.eval_shape(create), distributed.make_mesh())
+  state = jax.jit(create, out_shardings=shardings)()
+  with pytest.raises(checkpoint.CheckpointError,
+                     match=r'missing keys \(5\): params/coarse_matching/final_proj/bias'):
+    training.place_initial_variables(config, state)
+  config.init_dont_load = training_common.FROM_MIM_DONT_LOAD
+  loaded = training.place_initial_variables(config, state)
   mim_params = jax.device_get(result['state'].params)
-  np.testing.assert_array_equal(loaded['params']['backbone']['conv1']['kernel'],
+  np.testing.assert_array_equal(loaded.params['backbone']['conv1']['kernel'],
                                 mim_params['backbone']['conv1']['kernel'])
-  np.testing.assert_array_equal(loaded['params']['fine_process']['self_attn_f']['gamma'],
+  np.testing.assert_array_equal(loaded.params['fine_process']['self_attn_f']['gamma'],
                                 mim_params['fine_process']['self_attn_f']['gamma'])
-  assert isinstance(loaded['params']['coarse_matching']['final_proj']['kernel'],
-                    jax.ShapeDtypeStruct)   # not in the MIM model: left to the initialiser
+  assert (loaded.params['backbone']['conv1']['kernel'].sharding
+          == state.params['backbone']['conv1']['kernel'].sharding)
+  head = lambda s: s.params['coarse_matching']['final_proj']['kernel']
+  assert head(loaded) is head(state)   # not in the MIM model: its initialisation
 
 
 def one_pair_config(root, **overrides):
@@ -353,8 +365,8 @@ def _train_cmd(workdir, root):
 
 
 def _final_params(workdir):
-  from xoftr_jax import training
-  variables, step = training.read_run_variables(workdir)
+  from xoftr_jax import checkpoint
+  variables, step = checkpoint.read_run_variables(workdir)
   assert step == 6
   return variables['params']
 

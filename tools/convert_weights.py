@@ -29,7 +29,7 @@ import sys
 import jax
 import ml_collections
 
-from xoftr_jax import checkpoint, cli, config_utils, model as model_lib, pretrained, training
+from xoftr_jax import checkpoint, cli, config_utils, model as model_lib, pretrained
 
 # The parts of a run's config that describe the model for inference.
 MODEL_KEYS = config_utils.INFERENCE_KEYS
@@ -63,7 +63,7 @@ def _convert(args) -> None:
     if args.config:
       raise cli.UsageError('a run directory brings its own config; drop --config')
     config = config_utils.apply_overrides(run_config(source), overrides)
-    raw, step = training.read_run_variables(source, args.step)
+    raw, step = checkpoint.read_run_variables(source, args.step)
     template = model_lib.variable_shapes(model_lib.build(config))
     variables = checkpoint.check_against(raw, template, f'{source} step {step}')
     print(f'{source}: step {step}')

@@ -596,39 +596,45 @@ def _checked(name: str, value, dtype, source: str) -> np.ndarray:
   return out
 
 
+def _flax_key(name: str, value: np.ndarray) -> tuple[str, ...]:
+  """The Flax variable path of a PyTorch key the model does not have (the inverse of
+  `torch_key`, for naming it and matching `dont_load`): a Sequential index joins its
+  module (`layers.3` -> `layers_3`), the leaf is renamed by `LEAF_TABLE` (`weight`:
+  `kernel`, or `scale` when 1-D)."""
+  *modules, leaf = name.split('.')
+  path: list[str] = []
+  for m in modules:
+    if m.isdigit() and path:
+      path[-1] += f'_{m}'
+    else:
+      path.append(m)
+  if leaf == 'weight':
+    return ('params', *path, 'kernel' if np.ndim(value) >= 2 else 'scale')
+  for (collection, flax_leaf), torch_leaf in LEAF_TABLE.items():
+    if torch_leaf == leaf:
+      return (collection, *path, flax_leaf)
+  return ('params', *path, leaf)
+
+
 def from_torch_state_dict(state: Mapping[str, np.ndarray], template: Mapping[str, Any],
-                          source: str = 'checkpoint') -> dict:
+                          source: str = 'checkpoint', dont_load=()) -> dict:
   """Flax variables shaped like `template` (e.g. `jax.eval_shape(model.init, ...)`).
 
-  Fails with the full list of missing, unexpected and mis-shaped keys, or with
-  the key of a tensor that is not real and finite.
+  Every key is renamed (`torch_key`) and put in the Flax layout, then merged into
+  `template` by `merge_variables` (strict but for `dont_load`, Flax paths); errors
+  name the PyTorch keys.
   """
-  out, missing, mismatched, used = {}, [], [], set()
-  for (collection, *path), spec in traverse_util.flatten_dict(dict(template)).items():
-    key = torch_key(collection, tuple(path))
-    if key not in state:
-      missing.append(key)
+  want = traverse_util.flatten_dict(dict(template))
+  index = {torch_key(k[0], k[1:]): k for k in want}
+  loaded, names = {}, {}
+  for name, value in state.items():
+    if IGNORED_KEYS.match(name):
       continue
-    used.add(key)
-    value = to_flax_layout(np.asarray(state[key]), tuple(spec.shape))
-    if tuple(value.shape) != tuple(spec.shape):
-      mismatched.append(f'{key}: checkpoint {tuple(state[key].shape)} vs model '
-                        f'{tuple(spec.shape)} (Flax layout)')
-      continue
-    out[(collection, *path)] = (key, value, spec.dtype)
-  unexpected = sorted(k for k in state if k not in used and not IGNORED_KEYS.match(k))
-  problems = [f'{what} ({len(items)}): ' + _listing(items)
-              for what, items in (('missing keys', missing), ('unexpected keys', unexpected),
-                                  ('shape mismatches', mismatched)) if items]
-  if any(k.startswith('mask_token') for k in unexpected):
-    problems.append('the mask_token_* keys mean this is an XoFTR_Pretrain (MIM) checkpoint')
-  if problems:
-    raise CheckpointError(
-        f'{source} does not fit this model configuration (is it another architecture or '
-        'config? e.g. configs/xoftr_small.py vs configs/xoftr_default.py):\n  ' +
-        '\n  '.join(problems))
-  return traverse_util.unflatten_dict(
-      {k: _checked(key, value, dtype, source) for k, (key, value, dtype) in out.items()})
+    key = index.get(name) or _flax_key(name, value)
+    names[key] = name
+    loaded[key] = to_flax_layout(np.asarray(value), tuple(want[key].shape) if key in want else ())
+  names.update({k: n for n, k in index.items() if k not in names})
+  return merge_variables(loaded, template, dont_load, source, names=names.get)
 
 
 # --------------------------------------------------------------------------- own .npz format
@@ -801,48 +807,126 @@ def load(path, max_bytes: int | None = None) -> tuple[dict, dict | None]:
   return traverse_util.unflatten_dict(arrays, sep='/'), config
 
 
-def check_against(variables: Mapping[str, Any], template: Mapping[str, Any], source: str) -> dict:
-  """Validates already-Flax variables against `template` with the same listing as above."""
-  have = traverse_util.flatten_dict(dict(variables))
+def _dont_load_patterns(dont_load) -> list[re.Pattern]:
+  if isinstance(dont_load, str):
+    raise TypeError(f'dont_load is a sequence of regular expressions, got the string '
+                    f'{dont_load!r}; write ({dont_load!r},)')
+  try:
+    return [re.compile(p) for p in dont_load]
+  except (re.error, TypeError) as e:
+    raise ValueError(f'dont_load: {list(dont_load)!r} are not regular expressions ({e})') from e
+
+
+def merge_variables(loaded: Mapping, template: Mapping[str, Any], dont_load=(),
+                    source: str = 'checkpoint', names=None) -> dict:
+  """`template` ({'params', 'batch_stats'} nested, arrays or `jax.ShapeDtypeStruct`s)
+  with every leaf taken from `loaded` (nested, or flat with tuple keys), strictly.
+
+  The one merge of loaded weights into a model's variables (big_vision's
+  `merge_params`): a template leaf missing from `loaded`, a loaded leaf the
+  template does not have, or a shape mismatch is an error listing every such
+  key, unless the key ('/'-joined Flax path, e.g.
+  'params/coarse_matching/final_proj/kernel') fully matches one of the
+  `dont_load` regular expressions. A `dont_load` template leaf keeps its
+  template value (the very object: e.g. the initialiser's array); a `dont_load`
+  loaded leaf is dropped. A pattern that matches no key is an error too (a
+  typo would load silently otherwise). Loaded values are refused with their key
+  named unless real and finite, and cast to the template's dtype (numpy).
+  `names(key)`: how an error names a key (None: the Flax path).
+  """
+  patterns = _dont_load_patterns(dont_load)
+  have = dict(loaded) if loaded and isinstance(next(iter(loaded)), tuple) else (
+      traverse_util.flatten_dict(dict(loaded)))
   want = traverse_util.flatten_dict(dict(template))
-  name = lambda k: '/'.join(k)
-  missing = [name(k) for k in want if k not in have]
-  unexpected = [name(k) for k in have if k not in want]
-  mismatched = [f'{name(k)}: file {tuple(np.shape(have[k]))} vs model {tuple(s.shape)}'
-                for k, s in want.items() if k in have and tuple(np.shape(have[k])) != tuple(s.shape)]
-  if missing or unexpected or mismatched:
+  path = lambda k: '/'.join(k)
+  name = lambda k: (names and names(k)) or path(k)
+  skip = lambda k: any(p.fullmatch(path(k)) for p in patterns)
+  unused = [p.pattern for p in patterns if not any(p.fullmatch(path(k)) for k in {*have, *want})]
+  missing = [name(k) for k in want if k not in have and not skip(k)]
+  unexpected = [name(k) for k in have if k not in want and not skip(k)]
+  mismatched = [f'{name(k)}: checkpoint {tuple(np.shape(have[k]))} vs model '
+                f'{tuple(want[k].shape)} (Flax layout)'
+                for k in want if k in have and not skip(k)
+                and tuple(np.shape(have[k])) != tuple(want[k].shape)]
+  problems = [f'{what} ({len(items)}): ' + _listing(items)
+              for what, items in (('missing keys', missing), ('unexpected keys', unexpected),
+                                  ('shape mismatches', mismatched),
+                                  ('dont_load patterns that match no key', unused)) if items]
+  if any('mask_token' in k for k in unexpected):
+    problems.append('the mask_token_* keys mean this is an XoFTR_Pretrain (MIM) checkpoint')
+  if problems:
     raise CheckpointError(
-        f'{source} does not fit this model configuration:\n  missing ({len(missing)}): '
-        f'{_listing(missing)}\n  unexpected ({len(unexpected)}): {_listing(unexpected)}\n  '
-        f'shape mismatches ({len(mismatched)}): {_listing(mismatched)}')
+        f'{source} does not fit this model configuration (is it another architecture or '
+        'config? e.g. configs/xoftr_small.py vs configs/xoftr_default.py; variables to keep '
+        'at their initial values go in dont_load):\n  ' + '\n  '.join(problems))
   return traverse_util.unflatten_dict(
-      {k: _checked(name(k), v, want[k].dtype, source) for k, v in have.items()})
+      {k: spec if skip(k) else _checked(name(k), have[k], spec.dtype, source)
+       for k, spec in want.items()})
+
+
+def check_against(variables: Mapping[str, Any], template: Mapping[str, Any], source: str) -> dict:
+  """Already-Flax variables checked against `template`: `merge_variables`, no `dont_load`."""
+  return merge_variables(variables, template, (), source)
+
+
+def read_run_variables(workdir, step: int | None = None) -> tuple[dict, int]:
+  """-> ({'params', 'batch_stats'} of a train.py run's checkpoint as numpy, its step).
+
+  `workdir`: the run's directory (or its `checkpoints/`); `step`: None for the
+  latest. Read on the host, whatever the devices or processes that wrote it.
+  """
+  import jax  # pylint: disable=g-import-not-at-top
+  import orbax.checkpoint as ocp  # pylint: disable=g-import-not-at-top (training only)
+  path = pathlib.Path(workdir)
+  root = path / 'checkpoints' if (path / 'checkpoints').is_dir() else path
+  if not root.is_dir():
+    raise FileNotFoundError(f'{path} is not a train.py run directory')
+  with ocp.CheckpointManager(root, item_handlers={'state': ocp.PyTreeCheckpointHandler()}) as mngr:
+    steps = mngr.all_steps()
+    if not steps:
+      raise FileNotFoundError(f'no checkpoint in {root}')
+    if step is None:
+      step = mngr.latest_step()
+    elif step not in steps:
+      raise FileNotFoundError(f'no checkpoint of step {step} in {root}; steps: {sorted(steps)}')
+    tree = mngr.item_metadata(step)['state']
+    tree = {k: v for k, v in getattr(tree, 'tree', tree).items() if k in COLLECTIONS}
+    as_numpy = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree)
+    state = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+        item=tree, restore_args=as_numpy, partial_restore=True)))['state']
+  return {'params': state['params'], 'batch_stats': state.get('batch_stats', {})}, int(step)
 
 
 @dataclasses.dataclass(frozen=True)
 class WeightsFile:
-  """A weights file read once: its stored config and its variables for any model."""
+  """Weights read once: a stored config (if any) and variables for any model."""
   path: pathlib.Path
-  config: dict | None             # a project `.npz`'s stored config; None for official files
-  variables: dict | None          # a project `.npz`: Flax variables as stored
+  config: dict | None             # a project `.npz`'s stored config; None otherwise
+  variables: dict | None          # a project `.npz` or a train.py run: Flax variables as stored
   state_dict: dict | None         # an official checkpoint: the PyTorch state dict
 
-  def for_model(self, template: Mapping[str, Any]) -> dict:
-    """Variables for `template`, with missing/unexpected/mismatched keys listed on error."""
+  def for_model(self, template: Mapping[str, Any], dont_load=()) -> dict:
+    """Variables for `template` (`merge_variables`: strict but for `dont_load`), with
+    missing/unexpected/mismatched keys listed on error."""
     if self.variables is not None:
-      return check_against(self.variables, template, str(self.path))
-    return from_torch_state_dict(self.state_dict, template, str(self.path))
+      return merge_variables(self.variables, template, dont_load, str(self.path))
+    return from_torch_state_dict(self.state_dict, template, str(self.path), dont_load)
 
 
 def open_weights(path, max_bytes: int | None = None) -> WeightsFile:
-  """Reads an official torch checkpoint or a project `.npz` (chosen by suffix)."""
+  """Reads an official torch checkpoint, a project `.npz` (chosen by suffix) or a
+  train.py run directory (its latest checkpoint's parameters and statistics)."""
   path = pathlib.Path(path)
+  if path.is_dir():
+    return WeightsFile(path, None, read_run_variables(path)[0], None)
   if path.suffix == '.npz':
     variables, config = load(path, max_bytes)
     return WeightsFile(path, config, variables, None)
   return WeightsFile(path, None, None, read_torch_state_dict(path, max_bytes))
 
 
-def read_weights(path, template: Mapping[str, Any], max_bytes: int | None = None) -> dict:
-  """Variables for `template` from an official torch checkpoint or a project `.npz`."""
-  return open_weights(path, max_bytes).for_model(template)
+def read_weights(path, template: Mapping[str, Any], max_bytes: int | None = None,
+                 dont_load=()) -> dict:
+  """Variables for `template` from an official torch checkpoint, a project `.npz` or a
+  train.py run directory (`open_weights`, `WeightsFile.for_model`)."""
+  return open_weights(path, max_bytes).for_model(template, dont_load)

@@ -42,6 +42,7 @@ from typing import Any
 
 import cv2
 import flax.struct
+from flax import traverse_util
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -267,86 +268,30 @@ def _save(manager, step, state, data, metrics=None):
       state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data)), metrics=metrics)
 
 
-def read_run_variables(workdir, step: int | None = None) -> tuple[dict, int]:
-  """-> ({'params', 'batch_stats'} of a train.py run's checkpoint as numpy, its step).
+def place_initial_variables(config, state: TrainState) -> TrainState:
+  """`state` (sharded) with its parameters and BatchNorm statistics from `config.init_from`.
 
-  `workdir`: the run's directory (or its `checkpoints/`); `step`: None for the
-  latest. Read on the host, whatever the devices or processes that wrote it.
-  """
-  path = pathlib.Path(workdir)
-  root = path / 'checkpoints' if (path / 'checkpoints').is_dir() else path
-  if not root.is_dir():
-    raise FileNotFoundError(f'{path} is not a train.py run directory')
-  with ocp.CheckpointManager(root, item_handlers={'state': ocp.PyTreeCheckpointHandler()}) as mngr:
-    steps = mngr.all_steps()
-    if not steps:
-      raise FileNotFoundError(f'no checkpoint in {root}')
-    if step is None:
-      step = mngr.latest_step()
-    elif step not in steps:
-      raise FileNotFoundError(f'no checkpoint of step {step} in {root}; steps: {sorted(steps)}')
-    tree = mngr.item_metadata(step)['state']
-    tree = {k: v for k, v in getattr(tree, 'tree', tree).items() if k in ('params', 'batch_stats')}
-    as_numpy = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree)
-    state = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
-        item=tree, restore_args=as_numpy, partial_restore=True)))['state']
-  return {'params': state['params'], 'batch_stats': state.get('batch_stats', {})}, int(step)
-
-
-def _source_variables(path: pathlib.Path, template) -> dict:
-  """Flat {(collection, ...): array} in Flax layout from an orbax run, a `.npz` or a `.ckpt`."""
-  from flax import traverse_util  # pylint: disable=g-import-not-at-top
-  if path.is_dir():
-    return traverse_util.flatten_dict(read_run_variables(path)[0])
-  if path.suffix == '.npz':
-    return traverse_util.flatten_dict(weights_lib.load(path)[0])
-  state = weights_lib.read_torch_state_dict(path)
-  out = {}
-  for key, spec in traverse_util.flatten_dict(template).items():
-    name = weights_lib.torch_key(key[0], tuple(key[1:]))
-    if name in state:
-      out[key] = weights_lib.to_flax_layout(np.asarray(state[name]), tuple(spec.shape))
-  return out
-
-
-def _merge_initial(path, template, convert) -> dict:
-  """`template` with every leaf that `path` has with the same shape replaced by `convert(host, leaf)`."""
-  from flax import traverse_util  # pylint: disable=g-import-not-at-top
-  source = _source_variables(pathlib.Path(path), template)
-  merged, taken = {}, 0
-  for key, value in traverse_util.flatten_dict(template).items():
-    if key in source and tuple(np.shape(source[key])) == tuple(np.shape(value)):
-      merged[key] = convert(np.asarray(source[key], value.dtype), value)
-      taken += 1
-    else:
-      merged[key] = value
-  if taken == 0:
-    raise ValueError(f'init_from {path}: none of the model variables is there')
-  log.info('init_from %s: %d of %d variables loaded', path, taken, len(merged))
-  return traverse_util.unflatten_dict(merged)
-
-
-def load_initial_variables(path, template) -> dict:
-  """`template` variables with every leaf that exists, with the same shape, in `path`.
-
-  `path`: an orbax workdir (its latest checkpoint), a project `.npz` or an
-  official `.ckpt`, e.g. MIM pretraining weights for fine-tuning (the shared
-  backbone, transformer and fine process; mask tokens and the MIM `out_proj`
-  have no counterpart and the matching heads keep their initialisation).
-  """
-  return _merge_initial(path, template, lambda host, _: jnp.asarray(host))
-
-
-def place_initial_variables(path, state: TrainState) -> TrainState:
-  """`state` (sharded) with its parameters and BatchNorm statistics taken from `path`.
-
-  As `load_initial_variables`; every process reads `path` and places its own
-  shards of each loaded leaf in the leaf's sharding. The optimiser state does not
-  depend on parameter values (AdamW moments start at zero) and is kept.
+  `init_from`: a train.py run directory (its latest checkpoint), a project
+  `.npz` or an official `.ckpt`, merged strictly (`checkpoint.merge_variables`):
+  every variable must be there with its shape, and nothing else, except those
+  matching a `config.init_dont_load` pattern, which keep their initialisation
+  (e.g. the matching heads and the MIM-only tokens when fine-tuning from MIM
+  pretraining). Every process reads the file and places its own shards of each
+  loaded leaf in the leaf's sharding. The optimiser state does not depend on
+  parameter values (AdamW moments start at zero) and is kept.
   """
   template = {'params': state.params, 'batch_stats': state.batch_stats}
-  merged = _merge_initial(path, template, lambda host, leaf: distributed.place(host, leaf.sharding))
-  return state.replace(params=merged['params'], batch_stats=merged.get('batch_stats', {}))
+  merged = traverse_util.flatten_dict(weights_lib.read_weights(
+      config.init_from, template, dont_load=tuple(config.get('init_dont_load', ()))))
+  # A kept leaf is the template's own array; a loaded one is host numpy, placed.
+  leaves = traverse_util.flatten_dict(template)
+  kept = {k for k, leaf in leaves.items() if merged[k] is leaf}
+  placed = traverse_util.unflatten_dict({
+      k: leaf if k in kept else distributed.place(merged[k], leaf.sharding)
+      for k, leaf in leaves.items()})
+  log.info('init_from %s: %d variables loaded, %d kept at their initialisation (init_dont_load)',
+           config.init_from, len(merged) - len(kept), len(kept))
+  return state.replace(params=placed['params'], batch_stats=placed.get('batch_stats', {}))
 
 
 # ----------------------------------------------------------------------------
@@ -558,7 +503,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
   else:
     state = jax.jit(create_state, out_shardings=shardings)()
     if config.init_from:
-      state = place_initial_variables(config.init_from, state)
+      state = place_initial_variables(config, state)
   if start >= total_steps:
     tqdm.tqdm.write(f'nothing to do: the latest checkpoint (step {start}) is at total_steps '
                     f'{total_steps}')
