@@ -33,6 +33,13 @@ follow from the shapes (Conv `[O, I, kh, kw]` -> `[kh, kw, I, O]`, Linear and 1x
 convs used as Dense -> `[I, O]`). Weights that are not real numbers, or not
 finite, are refused with their key named.
 
+`.safetensors` files (the official weights as public mirrors ship them) are
+parsed here too, without the `safetensors` package: the 8-byte header length
+is bounded, the JSON header parsed, and every tensor's dtype, shape and byte
+span checked against the file size (spans tile the data exactly: no overlap,
+no hole, nothing past the end) before a byte of data is read; each tensor is
+then one bounded read. The state dict goes through the same key table.
+
 The project's own format is a plain `.npz` (no pickle) of the flattened
 variables plus a JSON header with the format version and the model config. It
 is read with the same archive limits; every `.npy` header is parsed and its
@@ -497,18 +504,15 @@ def _read_torch(zf: zipfile.ZipFile, limit: int) -> dict[str, np.ndarray]:
   except Exception as e:  # a malformed stream the scan let through, wrong argument types
     raise CheckpointError(f'unreadable checkpoint ({type(e).__name__}: {e})') from e
   del data
-  tensors = {}
-  for key, value in _state_dict_of(obj).items():
+  entries = _state_dict_of(obj)
+  for key, value in entries.items():
     if type(key) is not str:
       raise CheckpointError(f'state dict key {key!r:.100} is not a string')
     if type(value) is not _Tensor:
       raise CheckpointError(f'state dict entry {key!r:.100} is not a tensor '
                             f'({type(value).__name__})')
-    name = key[len(PREFIX):] if key.startswith(PREFIX) else key
-    if name in tensors:
-      raise CheckpointError(f'state dict holds {name!r} twice (with and without {PREFIX!r})')
-    tensors[name] = value
-  del obj
+  tensors = _unprefixed(entries)
+  del obj, entries
   storages = {t.storage.key: t.storage for t in tensors.values()}
   total = sum(t.nbytes for t in tensors.values()) + sum(s.nbytes for s in storages.values())
   if total > limit:
@@ -540,6 +544,119 @@ def read_torch_state_dict(path, max_bytes: int | None = None) -> dict[str, np.nd
       return _read_torch(zf, limit)
     except CheckpointError as e:
       raise CheckpointError(f"{path}: {e}") from e
+
+
+def _unprefixed(entries: Mapping[str, Any]) -> dict:
+  """A state dict with the Lightning `matcher.` prefix stripped; a key present with and
+  without it is refused."""
+  out = {}
+  for key, value in entries.items():
+    name = key[len(PREFIX):] if key.startswith(PREFIX) else key
+    if name in out:
+      raise CheckpointError(f'state dict holds {name!r} twice (with and without {PREFIX!r})')
+    out[name] = value
+  return out
+
+
+# --------------------------------------------------------------------------- safetensors
+
+_SAFETENSORS_DTYPES = {
+    'F64': np.float64, 'F32': np.float32, 'F16': np.float16, 'BF16': ml_dtypes.bfloat16,
+    'I64': np.int64, 'I32': np.int32, 'I16': np.int16, 'I8': np.int8, 'U8': np.uint8,
+    'BOOL': np.bool_,
+}
+
+
+def _unique_keys(pairs):
+  keys = [k for k, _ in pairs]
+  if len(keys) != len(set(keys)):
+    raise CheckpointError(f'the header names {next(k for k in keys if keys.count(k) > 1)!r:.100} '
+                          'twice')
+  return dict(pairs)
+
+
+def _safetensors_entries(header: bytes, data_size: int) -> dict:
+  """The header's tensors -> {name: (dtype, shape, begin, end)}, every field checked and the
+  spans tiling `[0, data_size)` exactly."""
+  try:
+    table = json.loads(header.decode('utf-8'), object_pairs_hook=_unique_keys)
+  except CheckpointError:
+    raise
+  except (ValueError, RecursionError) as e:   # UnicodeDecodeError, JSONDecodeError
+    raise CheckpointError(f'the header is not JSON ({type(e).__name__}: {e})') from e
+  if not isinstance(table, dict):
+    raise CheckpointError(f'the header is a JSON {type(table).__name__}, not an object')
+  table.pop('__metadata__', None)
+  entries = {}
+  for name, info in table.items():
+    if not isinstance(info, dict) or set(info) != {'dtype', 'shape', 'data_offsets'}:
+      raise CheckpointError(f'{name!r:.100}: expected dtype, shape and data_offsets')
+    dtype, shape, span = info['dtype'], info['shape'], info['data_offsets']
+    if dtype not in _SAFETENSORS_DTYPES:
+      raise CheckpointError(f'{name!r:.100}: dtype {dtype!r:.20} is not one of '
+                            f'{sorted(_SAFETENSORS_DTYPES)}')
+    if (not isinstance(shape, list) or len(shape) > _MAX_NDIM
+        or not all(_is_index(n) for n in shape)):
+      raise CheckpointError(f'{name!r:.100}: shape {shape!r:.100} is not a list of at most '
+                            f'{_MAX_NDIM} non-negative integers')
+    if (not isinstance(span, list) or len(span) != 2 or not all(_is_index(n) for n in span)
+        or span[0] > span[1]):
+      raise CheckpointError(f'{name!r:.100}: data_offsets {span!r:.100} are not [begin, end] '
+                            'with 0 <= begin <= end')
+    nbytes = math.prod(shape) * np.dtype(_SAFETENSORS_DTYPES[dtype]).itemsize
+    if span[1] - span[0] != nbytes:
+      raise CheckpointError(f'{name!r:.100}: shape {shape} of {dtype} takes {nbytes:,} bytes '
+                            f'but data_offsets span {span[1] - span[0]:,}')
+    entries[name] = (_SAFETENSORS_DTYPES[dtype], tuple(shape), span[0], span[1])
+  end = 0
+  for name, (_, _, begin, stop) in sorted(entries.items(), key=lambda e: e[1][2:]):
+    if begin != end:
+      raise CheckpointError(f'{name!r:.100}: data_offsets start at {begin:,}, expected {end:,} '
+                            '(tensors must tile the data without overlap or hole)')
+    end = stop
+  if end != data_size:
+    raise CheckpointError(f'the tensors end at byte {end:,} of the data, which has '
+                          f'{data_size:,} (beyond the file, or bytes no tensor covers)')
+  return entries
+
+
+def read_safetensors(path, max_bytes: int | None = None) -> dict[str, np.ndarray]:
+  """The tensors of a `.safetensors` file as numpy arrays, `matcher.` prefix stripped.
+
+  Torch-free and without the `safetensors` package (module docstring): the file
+  is at most `max_bytes` (default `DEFAULT_MAX_BYTES`), the header at most
+  `_MAX_JSON_HEADER` bytes, and every span is checked before any data is read.
+  """
+  path, limit = pathlib.Path(path), _limit(max_bytes)
+  if not path.is_file():
+    raise CheckpointError(f'checkpoint {path} does not exist or is not a file')
+  size = path.stat().st_size
+  if size > limit:
+    raise CheckpointError(f'{path}: {size:,} bytes, over the {limit:,}-byte limit (max_bytes)')
+  try:
+    with open(path, 'rb') as f:
+      head = f.read(8)
+      if len(head) < 8:
+        raise CheckpointError('shorter than the 8-byte header length; not a .safetensors file')
+      nheader = int.from_bytes(head, 'little')
+      if nheader > min(_MAX_JSON_HEADER, size - 8):
+        raise CheckpointError(f'declares a {nheader:,}-byte header; the file has {size - 8:,} '
+                              f'bytes after the length and at most {_MAX_JSON_HEADER:,} are read')
+      entries = _safetensors_entries(f.read(nheader), size - 8 - nheader)
+      if sys.byteorder != 'little':
+        raise CheckpointError('.safetensors files are read on little-endian machines only')
+      out = {}
+      for name, (dtype, shape, begin, end) in entries.items():
+        f.seek(8 + nheader + begin)
+        data = f.read(end - begin)   # at most the file size, checked above
+        if len(data) != end - begin:
+          raise CheckpointError(f'{name!r:.100} is truncated (the file changed while read)')
+        out[name] = np.frombuffer(data, dtype).reshape(shape)
+      return _unprefixed(out)
+  except CheckpointError as e:
+    raise CheckpointError(f'{path}: {e}') from e
+  except OSError as e:
+    raise CheckpointError(f'{path}: cannot be read ({e})') from e
 
 
 def torch_key(collection: str, path: tuple[str, ...]) -> str:
@@ -922,7 +1039,8 @@ def open_weights(path, max_bytes: int | None = None) -> WeightsFile:
   if path.suffix == '.npz':
     variables, config = load(path, max_bytes)
     return WeightsFile(path, config, variables, None)
-  return WeightsFile(path, None, None, read_torch_state_dict(path, max_bytes))
+  read = read_safetensors if path.suffix == '.safetensors' else read_torch_state_dict
+  return WeightsFile(path, None, None, read(path, max_bytes))
 
 
 def read_weights(path, template: Mapping[str, Any], max_bytes: int | None = None,
