@@ -1,14 +1,35 @@
-"""Shared test fixtures: where ../shared is, and skipping cleanly without it."""
+"""Shared test fixtures: where ../shared is, and skipping cleanly without it.
+
+The suite compiles many XLA programs; most of its time is compilation. To keep
+it short:
+* one persistent XLA compilation cache per session (a temporary directory,
+  removed at the end; set JAX_COMPILATION_CACHE_DIR to keep one across runs):
+  identical programs compiled again by another test, module or subprocess
+  (train.py, the export script) are read back instead of compiled. The
+  summary line `XLA cache: ...` says how many compilations it saved;
+* compiled models are shared through module- or session-scoped fixtures;
+* the few end-to-end runs (train.py, several processes) are marked `slow`:
+  `python -m pytest -q -m "not slow"` is the quick subset (CI runs them all).
+With `-q` pytest prints one dot per finished test.
+"""
+import collections
+import gc
 import importlib.util
 import os
 import pathlib
+import shutil
 import tempfile
 
 import pytest
 
-# One XLA compilation cache for the session (and the subprocesses the tests
-# start): identical programs compiled by several tests are compiled once.
-os.environ.setdefault('JAX_COMPILATION_CACHE_DIR', tempfile.mkdtemp(prefix='xoftr_xla_cache_'))
+# Set before anything imports jax; the subprocesses the tests start inherit them.
+_OWN_CACHE = None
+if 'JAX_COMPILATION_CACHE_DIR' not in os.environ:
+  _OWN_CACHE = os.environ['JAX_COMPILATION_CACHE_DIR'] = tempfile.mkdtemp(prefix='xoftr_xla_cache_')
+# Cache every program, not only those that took over 1 s to compile (JAX's
+# default, which on a loaded machine would depend on the load).
+os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0')
+_CACHE_EVENTS = collections.Counter()
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = pathlib.Path(os.environ.get('XOFTR_SHARED', REPO.parent / 'shared'))
@@ -60,3 +81,38 @@ def load_tool():
     spec.loader.exec_module(module)
     return module
   return load
+
+
+def pytest_configure(config):
+  config.addinivalue_line('markers', 'slow: an end-to-end run (train.py, several processes); '
+                          'the quick subset is -m "not slow"')
+  import jax  # pylint: disable=import-outside-toplevel
+  jax.monitoring.register_event_listener(lambda event, **_: _CACHE_EVENTS.update([event]))
+  jax.monitoring.register_event_duration_secs_listener(
+      lambda event, secs, **_: _CACHE_EVENTS.update({event: secs}))
+
+
+@pytest.fixture(autouse=True, scope='module')
+def _release_compiled_programs():
+  """After each module: drop its compiled programs and return the freed heap to the OS,
+  so that executables of earlier files do not add up (a later identical program is
+  read back from the persistent cache)."""
+  yield
+  import jax  # pylint: disable=import-outside-toplevel
+  from xoftr_jax import runtime  # pylint: disable=import-outside-toplevel
+  jax.clear_caches()
+  gc.collect()
+  runtime.release_compile_memory()
+
+
+def pytest_terminal_summary(terminalreporter):
+  prefix = '/jax/compilation_cache/'
+  hits, written = _CACHE_EVENTS[prefix + 'cache_hits'], _CACHE_EVENTS[prefix + 'cache_misses']
+  saved = _CACHE_EVENTS[prefix + 'compile_time_saved_sec']
+  terminalreporter.write_line(f'XLA cache (this process): {hits} programs read back '
+                              f'(~{saved:.0f} s of compilation saved), {written} compiled and written')
+
+
+def pytest_unconfigure(config):
+  if _OWN_CACHE:
+    shutil.rmtree(_OWN_CACHE, ignore_errors=True)
