@@ -339,6 +339,7 @@ print(json.dumps(dict(devices=jax.device_count(), loss1=loss1, loss4=loss4,
 '''
 
 
+@pytest.mark.slow
 def test_four_devices_equal_one_device(pairs):
   env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=4')
   proc = subprocess.run([sys.executable, '-c', EQUIVALENCE, str(pairs), str(REPO)], env=env,
@@ -371,6 +372,7 @@ def _final_params(workdir):
   return variables['params']
 
 
+@pytest.mark.slow
 def test_train_py_end_to_end_and_bit_identical_resume_after_sigkill(pairs, tmp_path, load_tool):
   """train.py from the command line: a full 6-step run (validation, TensorBoard, last and best
   checkpoints), and a run killed with SIGKILL after its step-3 checkpoint, then resumed."""
