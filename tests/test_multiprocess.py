@@ -1,6 +1,7 @@
 """train.py in 2 local processes: jax.distributed on 127.0.0.1, CPU (gloo), as the README documents.
 
-Two runs side by side, each 2 processes x 1 CPU device, global batch 2:
+Two runs one after the other (2 processes at a time, which keeps the peak
+memory at two processes'), each 2 processes x 1 CPU device, global batch 2:
 * matching (`configs/cpu_smoke.py`) with validation and a best checkpoint
   (every process evaluates its share of the pairs and saves; the deadlock of
   #17 was process 0 saving alone);
@@ -25,7 +26,11 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from tests.test_training import REPO, write_pairs
+
+pytestmark = pytest.mark.slow   # 8 train.py processes: the quick subset (-m 'not slow') skips it
 
 # Per launch: a deadlock fails here instead of hanging CI (raise it on a loaded machine).
 TIMEOUT_S = int(os.environ.get('XOFTR_MULTIPROCESS_TIMEOUT_S', 420))
@@ -100,8 +105,9 @@ def test_two_processes_train_validate_picture_and_resume(tmp_path):
   root = write_pairs(tmp_path / 'pairs')
   cache = tmp_path / 'xla_cache'
   configs = {'matching': 'configs/cpu_smoke.py', 'mim': 'configs/cpu_smoke.py:pretrain'}
-  first = _finish({name: _start(_flags(root, tmp_path / name, config, 2), cache,
-                                tmp_path / f'{name}_first') for name, config in configs.items()})
+  first = {name: _finish({name: _start(_flags(root, tmp_path / name, config, 2), cache,
+                                        tmp_path / f'{name}_first')})[name]
+           for name, config in configs.items()}
   for name, (out0, out1) in first.items():
     a, b = _finished(out0), _finished(out1)
     assert a['step'] == b['step'] == '2', (name, a, b)
@@ -116,8 +122,9 @@ def test_two_processes_train_validate_picture_and_resume(tmp_path):
             for name in configs}
   assert b'val/matches_0' in events['matching'] and b'train/mim_image0' in events['mim']
 
-  again = _finish({name: _start(_flags(root, tmp_path / name, config, 3), cache,
-                                tmp_path / f'{name}_resumed') for name, config in configs.items()})
+  again = {name: _finish({name: _start(_flags(root, tmp_path / name, config, 3), cache,
+                                        tmp_path / f'{name}_resumed')})[name]
+           for name, config in configs.items()}
   for name, (out0, out1) in again.items():
     assert 'resumed from step 2' in out0 and 'resumed from step 2' in out1, (name, out0[-2000:])
     a, b = _finished(out0), _finished(out1)
