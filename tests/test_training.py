@@ -407,7 +407,9 @@ def _check_run_export(tool, workdir, params, tmp_path):
   from xoftr_jax import api, checkpoint
   out = tmp_path / 'run.npz'
   assert tool.main([str(workdir), str(out), '--step', '3']) == 0
-  assert tool.main([str(workdir), str(out)]) == 0
+  # As the README gives it: a run directory relative to the working directory (orbax itself
+  # refuses relative paths).
+  assert tool.main([os.path.relpath(workdir), str(out)]) == 0
   assert tool.main([str(workdir), str(tmp_path / 'x.npz'), '--step', '4']) == 2  # no such step
   variables, stored = checkpoint.load(out)
   assert sorted(stored) == ['loss', 'model', 'preprocess']

@@ -998,6 +998,7 @@ def read_run_variables(workdir, step: int | None = None) -> tuple[dict, int]:
   root = path / 'checkpoints' if (path / 'checkpoints').is_dir() else path
   if not root.is_dir():
     raise FileNotFoundError(f'{path} is not a train.py run directory')
+  root = root.absolute()                       # orbax refuses relative paths
   with ocp.CheckpointManager(root, item_handlers={'state': ocp.PyTreeCheckpointHandler()}) as mngr:
     steps = mngr.all_steps()
     if not steps:
