@@ -56,4 +56,6 @@ def add_training_fields(config: ml_collections.ConfigDict, objective: str) -> ml
   config.eval.best_metric = ''
   config.eval.ransac_threshold = 3.0    # px for homography; pose uses the official 1.5
   config.eval.num_pictures = 2          # match pictures written to TensorBoard
+  config.eval.batch_size = 4            # pairs per forward on each process (over its devices)
+  config.eval.bucket = 64               # unpadded images padded to sides rounded up to this (0: none)
   return config

@@ -300,6 +300,38 @@ def test_training_precision_policy(pairs):
   assert metrics['loss'].dtype == np.float32
 
 
+def test_evaluation_in_size_buckets_equals_one_pair_at_a_time(tmp_path):
+  """Unpadded validation pairs of two sizes (48x64, 64x48), batched 4 at a time in one
+  64x64 bucket, give the errors and match counts of one pair at a time at its own size,
+  with one compile instead of one per size (the shipped weights: real matches)."""
+  from xoftr_jax import checkpoint, model as model_lib, pretrained, training
+  root = write_pairs(tmp_path / 'pairs', n=6)
+  for k in range(1, 6, 2):                       # every other pair upright: 128 x 96
+    for folder in ('visible', 'infrared'):
+      f = root / folder / f'P{k:03d}.png'
+      cv2.imwrite(str(f), cv2.imread(str(f), cv2.IMREAD_GRAYSCALE).T.copy())
+  config = smoke_config(root, **{'eval.max_pairs': 0})
+  src = config.data.val.sources.roadscene
+  src.num_test, src.pad, src.homographies_per_pair = 4, False, 2
+  net = model_lib.build(config)
+  variables = checkpoint.read_weights(pretrained.path(), model_lib.variable_shapes(net))
+  runs = {}
+  for name, (batch_size, bucket) in {'bucketed': (4, 64), 'one_by_one': (1, 0)}.items():
+    config.eval.batch_size, config.eval.bucket = batch_size, bucket
+    evaluator = training.Evaluator(config, net, config.data.val)
+    runs[name] = evaluator, evaluator.local_errors(variables)
+  (bucketed, (e_b, m_b, pics)), (single, (e_s, m_s, _)) = runs['bucketed'], runs['one_by_one']
+  shapes = {ex['image0'].shape for _, ex in single._examples()}
+  assert shapes == {(48, 64), (64, 48)}
+  assert len(e_b) == 8 and m_b == m_s and sum(m_b) > 20, (m_b, m_s)
+  np.testing.assert_allclose(e_b, e_s, rtol=1e-3)
+  assert bucketed.forward._cache_size() == 1 and single.forward._cache_size() == 2
+  assert len(pics) == config.eval.num_pictures
+  config.eval.bucket = 12
+  with pytest.raises(ValueError, match='multiple of the coarse stride 8'):
+    training.Evaluator(config, net, config.data.val)
+
+
 EQUIVALENCE = r'''
 import json, os, sys
 import jax, jax.numpy as jnp, numpy as np

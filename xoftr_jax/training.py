@@ -50,11 +50,13 @@ import numpy as np
 import optax
 import orbax.checkpoint as ocp
 import tqdm
+from jax.sharding import NamedSharding, PartitionSpec as P
 
 from xoftr_jax import checkpoint as weights_lib
 from xoftr_jax import data as data_lib
 from xoftr_jax import distributed, layers, mim, objectives, optimizer, visualize
 from xoftr_jax import homography as homography_lib
+from xoftr_jax.api import bucket_shape
 from xoftr_jax import model as model_lib
 
 log = logging.getLogger(__name__)
@@ -318,11 +320,19 @@ class Evaluator:
   matrix, RANSAC 1.5 px), AUC at 5/10/20 degrees.
 
   Process p of P evaluates pairs p, p + P, ... (of the first `eval.max_pairs`)
-  on its first local device, with no collective; the per-pair errors are then
+  on its own devices, with no collective; the per-pair errors are then
   gathered (every process must call `__call__`), so every process computes the
   same metrics from the same numbers, and the pairs and metrics do not depend
-  on P. The pictures are process 0's first pairs. The forward is jitted once
-  for the run (one compile per image size).
+  on P. The pictures are process 0's first pairs.
+
+  Batched, in size buckets: a pair the loader padded (masks, as in training)
+  keeps its shape; an unpadded pair is zero-padded at the bottom/right to its
+  sides rounded up to `eval.bucket` and passed with its sizes, so the padding
+  takes no part (`XoFTR.__call__`'s size0/size1). `eval.batch_size` pairs of one
+  bucket (rounded up to a multiple of the local devices) go through the forward
+  at once, sharded over this process's devices; a bucket's last batch is filled
+  with copies of its first pair, whose results are dropped. The forward is
+  jitted once for the run and compiles once per bucket.
   """
 
   def __init__(self, config, net, data_config):
@@ -334,49 +344,94 @@ class Evaluator:
     if config.eval.max_pairs:
       total = min(total, config.eval.max_pairs)
     self.num_local = len(range(p, total, n))
-    self.forward = jax.jit(
-        lambda v, a, b, m0, m1, s0, s1: net.apply(v, a, b, m0, m1, s0, s1))
+    devices = jax.local_devices()
+    self.mesh = jax.sharding.Mesh(np.asarray(devices), ('data',))
+    wanted = max(1, min(config.eval.batch_size, self.num_local))
+    self.batch_size = -(-wanted // len(devices)) * len(devices)
+    self.bucket = config.eval.bucket
+    if self.bucket % config.model.resolution[0]:
+      raise ValueError(f'config.eval.bucket={self.bucket} must be a multiple of the coarse '
+                       f'stride {config.model.resolution[0]} (or 0: no buckets)')
+    self.forward = jax.jit(lambda variables, inputs: net.apply(variables, **inputs))
 
-  def _pair_error(self, batch, b, k0, k1) -> float:
+  def _pair_error(self, example, k0, k1) -> float:
     config = self.config
     if config.eval.kind == 'homography':
-      w0, h0 = _content_size(batch['pixel_mask0'][b], batch['scale0'][b])
+      w0, h0 = _content_size(example['pixel_mask0'], example['scale0'])
       h_est = None
       if len(k0) >= 4:
         h_est, _ = cv2.findHomography(k0.astype(np.float64), k1.astype(np.float64), cv2.RANSAC,
                                       config.eval.ransac_threshold)
-      return float(homography_lib.corner_error(h_est, np.asarray(batch['H_0to1'][b], np.float64),
+      return float(homography_lib.corner_error(h_est, np.asarray(example['H_0to1'], np.float64),
                                                w0, h0))
     from xoftr_jax.evaluation import metrics as metrics_lib  # pylint: disable=g-import-not-at-top
-    res = metrics_lib.estimate_pose(k0, k1, batch['K0'][b], batch['K1'][b], 1.5, 0.99999)
+    res = metrics_lib.estimate_pose(k0, k1, example['K0'], example['K1'], 1.5, 0.99999)
     if res is None:
       return float('inf')
-    t_err, r_err = metrics_lib.relative_pose_error(batch['T_0to1'][b], res[0], res[1])
+    t_err, r_err = metrics_lib.relative_pose_error(example['T_0to1'], res[0], res[1])
     return float(max(t_err, r_err))
 
-  def local_errors(self, variables) -> tuple[list[float], list[int], list[np.ndarray]]:
-    """This process's pairs: (errors, matches per pair, pictures)."""
-    errors, matches, pictures = [], [], []
+  def model_inputs(self, example) -> dict:
+    """One pair's forward inputs (no batch axis): padded images with their masks, or
+    unpadded ones zero-padded to their bucket with their sizes (h, w)."""
+    x = {'scale0': example['scale0'], 'scale1': example['scale1']}
+    unpadded = example['pixel_mask0'].all() and example['pixel_mask1'].all()
+    for i in (0, 1):
+      image = example[f'image{i}']
+      if self.bucket and unpadded:
+        padded = np.zeros(bucket_shape(image.shape, self.bucket), np.float32)
+        padded[:image.shape[0], :image.shape[1]] = image
+        x[f'image{i}'], x[f'size{i}'] = padded[..., None], np.array(image.shape, np.int32)
+      else:
+        x[f'image{i}'], x[f'mask{i}'] = image[..., None], example[f'mask{i}']
+    return x
+
+  def _examples(self):
+    """This process's pairs as (index, example without the batch axis)."""
     if self.num_local == 0:
-      return errors, matches, pictures
-    for batch in self.loader:
-      arr = {k: jnp.asarray(batch[k])
-             for k in ('image0', 'image1', 'mask0', 'mask1', 'scale0', 'scale1')}
-      out = jax.device_get(self.forward(variables, arr['image0'][..., None],
-                                        arr['image1'][..., None], arr['mask0'], arr['mask1'],
-                                        arr['scale0'], arr['scale1']))
-      for b in range(out.valid.shape[0]):
+      return
+    for n, batch in enumerate(self.loader):
+      yield n, {k: v[0] for k, v in batch.items() if isinstance(v, np.ndarray)}
+      if n + 1 >= self.num_local:
+        return
+
+  def _batches(self):
+    """(examples, stacked inputs) of `batch_size` pairs of one bucket at a time."""
+    pending = {}
+    for n, example in self._examples():
+      x = self.model_inputs(example)
+      key = tuple(sorted((k, v.shape) for k, v in x.items()))
+      group = pending.setdefault(key, [])
+      group.append((n, example, x))
+      if len(group) == self.batch_size:
+        yield self._stack(pending.pop(key))
+    for group in pending.values():
+      yield self._stack(group)
+
+  def _stack(self, group):
+    full = group + [group[0]] * (self.batch_size - len(group))   # one shape per bucket
+    inputs = {k: np.stack([x[k] for _, _, x in full]) for k in group[0][2]}
+    return [(n, example) for n, example, _ in group], inputs
+
+  def local_errors(self, variables) -> tuple[list[float], list[int], list[np.ndarray]]:
+    """This process's pairs, in their order: (errors, matches per pair, pictures)."""
+    rows = {}
+    variables = jax.device_put(variables, NamedSharding(self.mesh, P()))
+    on_devices = NamedSharding(self.mesh, P('data'))
+    for examples, inputs in self._batches():
+      out = jax.device_get(self.forward(variables, jax.device_put(inputs, on_devices)))
+      for b, (n, example) in enumerate(examples):
         v = out.valid[b]
         k0, k1, conf = out.keypoints0[b][v], out.keypoints1[b][v], out.confidence[b][v]
-        matches.append(int(len(conf)))
-        errors.append(self._pair_error(batch, b, k0, k1))
-        if len(pictures) < self.config.eval.num_pictures:
-          pictures.append(visualize.draw_matches(batch['image0'][b], batch['image1'][b],
-                                                 k0 / batch['scale0'][b], k1 / batch['scale1'][b],
-                                                 conf, order='bgr'))   # _add_picture takes BGR
-      if len(errors) >= self.num_local:
-        break
-    return errors[:self.num_local], matches[:self.num_local], pictures
+        picture = None
+        if n < self.config.eval.num_pictures:
+          picture = visualize.draw_matches(example['image0'], example['image1'],
+                                           k0 / example['scale0'], k1 / example['scale1'], conf,
+                                           order='bgr')   # _add_picture takes BGR
+        rows[n] = (self._pair_error(example, k0, k1), int(len(conf)), picture)
+    rows = [rows[n] for n in sorted(rows)]
+    return ([r[0] for r in rows], [r[1] for r in rows],
+            [r[2] for r in rows if r[2] is not None])
 
   def __call__(self, state: TrainState) -> tuple[dict, list[np.ndarray]]:
     from xoftr_jax.evaluation import metrics as metrics_lib  # pylint: disable=g-import-not-at-top
