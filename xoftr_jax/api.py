@@ -42,10 +42,11 @@ official parity untouched):
 """
 from __future__ import annotations
 
+import collections
 import logging
-import math
 import os
 import pathlib
+import threading
 import warnings
 from typing import Any, Mapping, Union
 
@@ -185,29 +186,80 @@ def _empty_result() -> dict[str, np.ndarray]:
           'confidence': np.zeros((0,), np.float32), 'num_overflow': np.int64(0)}
 
 
+def batch_indexes(results) -> dict[str, np.ndarray]:
+  """Per-pair results (`Matcher.match_batch`) as one kornia-style output.
+
+  -> `keypoints0 [M, 2]`, `keypoints1 [M, 2]`, `confidence [M]` concatenated
+  over the pairs, and `batch_indexes [M]` int64, the pair each match belongs
+  to (what kornia's `LoFTR` returns as `batch_indexes`).
+  """
+  results = list(results)
+  cat = lambda key, shape: (np.concatenate([r[key] for r in results]) if results
+                            else np.zeros(shape, np.float32))
+  return {'keypoints0': cat('keypoints0', (0, 2)), 'keypoints1': cat('keypoints1', (0, 2)),
+          'confidence': cat('confidence', (0,)),
+          'batch_indexes': np.repeat(np.arange(len(results), dtype=np.int64),
+                                     [len(r['confidence']) for r in results])}
+
+
+def resolve_device(device) -> jax.Device:
+  """A `jax.Device` from a device, a platform name ('cpu', 'gpu', 'cuda', 'tpu', with an
+  optional ':N' index) or None (JAX's default device); ValueError naming what exists."""
+  if device is None:
+    return jax.devices()[0]
+  if isinstance(device, jax.Device):
+    return device
+  text = str(device)
+  platform, _, index = text.partition(':')
+  try:
+    devices = jax.devices({'cuda': 'gpu'}.get(platform, platform))
+    return devices[int(index or 0)]
+  except (RuntimeError, ValueError, IndexError) as e:
+    known = ', '.join(f'{d.platform}:{d.id}' for d in jax.devices())
+    raise ValueError(f'device {text!r} is not available (JAX sees {known})') from e
+
+
+class _Prepared:
+  """One pair ready for the model: padded inputs `[H, W]`, scales `[2]`, valid sizes
+  `[2]` (bucketing) or coarse masks `[H/8, W/8]` (square padding), original shapes."""
+
+  def __init__(self, index: int, inputs, scales, shapes):
+    (self.x0, self.size0, self.mask0), (self.x1, self.size1, self.mask1) = inputs
+    self.index, (self.scale0, self.scale1), self.shapes = index, scales, shapes
+
+  @property
+  def key(self):
+    return self.x0.shape, self.x1.shape
+
+
 class Matcher:
   """A jit-compiled XoFTR matcher with loaded weights.
 
-  One compilation per distinct pair of (bucketed) input shapes, batch 1;
-  `compiled_shapes` lists them. The config is validated
-  (`config_utils.validate`): a bad value is a ValueError naming the key.
+  One compilation per batch size and distinct pair of (bucketed) input shapes;
+  `compiled_shapes` lists them, `warmup` compiles ahead. Compilation is
+  serialised by a lock, so threads calling `match` on a new shape at once
+  compile it once. The config is validated (`config_utils.validate`): a bad
+  value is a ValueError naming the key.
   """
 
-  def __init__(self, variables, config: ml_collections.ConfigDict):
+  def __init__(self, variables, config: ml_collections.ConfigDict, device=None):
     self.config = config_utils.validate(config)
     self.net = model_lib.build(config)
-    self.variables = jax.device_put(variables)
+    self.device = resolve_device(device)
+    self.variables = jax.device_put(variables, self.device)
     self.pad_square = bool(config.preprocess.get('pad_square', False))
     self.bucket = 0 if self.pad_square else config.preprocess.get('bucket', 0)
     self._forward = jax.jit(
         lambda v, a, b, s0, s1, n0, n1, m0, m1, k: self.net.apply(
             v, a, b, m0, m1, scale0=s0, scale1=s1, size0=n0, size1=n1, max_matches=k),
-        static_argnums=9, compiler_options=runtime.compiler_options())
+        static_argnums=9, compiler_options=runtime.compiler_options(self.device.platform))
     self._compiled = {}
+    self._lock = threading.Lock()
+    self._overflow_warned = False
 
   @property
   def compiled_shapes(self) -> list:
-    """The (image0, image1) input shapes compiled so far (one executable each)."""
+    """The (image0, image1) input shapes `[B, H, W, 1]` compiled so far (one executable each)."""
     return list(self._compiled)
 
   def slots(self, shape0, shape1) -> int:
@@ -217,22 +269,23 @@ class Matcher:
     cells = lambda hw: (hw[0] // stride) * (hw[1] // stride)
     return max(1, min(self.config.model.match_coarse.max_matches, cells(shape0) + cells(shape1)))
 
-  def check_memory(self, shape0, shape1, k: int) -> None:
-    """Refuses dense paths whose working memory for inputs of these (H, W) would exceed
-    `MAX_WORKING_BYTES` (an estimate: the similarity and its two softmaxes; fine windows
-    of both images at both levels with their attention intermediates)."""
+  def check_memory(self, shape0, shape1, k: int, batch: int = 1) -> None:
+    """Refuses dense paths whose working memory for `batch` pairs of inputs of these
+    (H, W) would exceed `MAX_WORKING_BYTES` (an estimate: the similarity and its two
+    softmaxes; fine windows of both images at both levels with their attention
+    intermediates)."""
     m = self.config.model
     stride = m.resolution[0]
     cells = lambda hw: (hw[0] // stride) * (hw[1] // stride)
     gib = lambda n: f'{n / (1 << 30):.1f} GiB'
-    dense = 3 * 4 * cells(shape0) * cells(shape1)
+    dense = 3 * 4 * cells(shape0) * cells(shape1) * batch
     if not m.match_coarse.get('row_chunk', 0) and dense > MAX_WORKING_BYTES:
       raise ValueError(f'model.match_coarse.row_chunk=0 (the dense similarity) needs about '
-                       f'{gib(dense)} for inputs {shape0} and {shape1}, over '
-                       f'{gib(MAX_WORKING_BYTES)}; set a row_chunk (e.g. 128) or a smaller '
-                       'preprocess.resize')
+                       f'{gib(dense)} for {batch} pair(s) of inputs {shape0} and {shape1}, over '
+                       f'{gib(MAX_WORKING_BYTES)}; set a row_chunk (e.g. 128), a smaller '
+                       'preprocess.resize or batch_size')
     chunk = m.get('fine_chunk', 0)
-    at_once = k if not chunk or chunk >= k else chunk
+    at_once = batch * k if not chunk or chunk >= batch * k else chunk
     d0, d1 = m.resnet.block_dims[:2]
     per_slot = 2 * 4 * 16 * (m.fine_window_size ** 2 * d0 + m.medium_window_size ** 2 * d1)
     if at_once * per_slot > MAX_WORKING_BYTES:
@@ -241,30 +294,48 @@ class Matcher:
                        f'about {gib(at_once * per_slot)}, over {gib(MAX_WORKING_BYTES)}; set '
                        'model.fine_chunk (e.g. 128) or fewer max_matches')
 
-  def _call(self, *args):
-    """The forward on (image0, image1, scale0, scale1, size0, size1, mask0, mask1); compiles
-    once per shape."""
-    shape0, shape1 = args[0].shape[1:3], args[1].shape[1:3]
-    k = self.slots(shape0, shape1)
-    key = (args[0].shape, args[1].shape)
-    if key not in self._compiled:
-      self.check_memory(shape0, shape1, k)
-      self._compiled[key] = self._forward.lower(self.variables, *args, k).compile()
-      runtime.release_compile_memory()
-    return self._compiled[key](self.variables, *args)
+  def _specs(self, batch: int, shape0, shape1):
+    """Abstract model arguments (image0, image1, scale0, scale1, size0, size1, mask0, mask1)."""
+    sharding = jax.sharding.SingleDeviceSharding(self.device)
+    spec = lambda shape, dtype: jax.ShapeDtypeStruct((batch, *shape), dtype, sharding=sharding)
+    stride = self.config.model.resolution[0]
+    sizes = masks = (None, None)
+    if self.bucket:
+      sizes = (spec((2,), jnp.int32),) * 2
+    if self.pad_square:
+      masks = tuple(spec((s[0] // stride, s[1] // stride), jnp.bool_) for s in (shape0, shape1))
+    return (spec((*shape0, 1), jnp.float32), spec((*shape1, 1), jnp.float32),
+            spec((2,), jnp.float32), spec((2,), jnp.float32), *sizes, *masks)
+
+  def _executable(self, batch: int, shape0, shape1):
+    """The compiled forward for `batch` pairs of padded inputs of these (H, W); compiled
+    once, under the lock."""
+    key = ((batch, *shape0, 1), (batch, *shape1, 1))
+    with self._lock:
+      if key not in self._compiled:
+        k = self.slots(shape0, shape1)
+        self.check_memory(shape0, shape1, k, batch)
+        log.info('compiling XoFTR for %d pair(s) of %dx%d and %dx%d inputs (once per batch '
+                 'size and input size; tens of seconds on a CPU)', batch, *shape0, *shape1)
+        specs = self._specs(batch, shape0, shape1)
+        self._compiled[key] = self._forward.lower(self.variables, *specs, k).compile()
+        runtime.release_compile_memory()
+      return self._compiled[key]
 
   @classmethod
   def from_checkpoint(cls, path=None, config: ml_collections.ConfigDict | str | None = None,
                       overrides: Mapping[str, Any] | None = None,
-                      max_bytes: int | None = None) -> 'Matcher':
-    """Loads an official `.ckpt` or a project `.npz`; None: the shipped weights.
+                      max_bytes: int | None = None, device=None) -> 'Matcher':
+    """Loads an official `.ckpt`, a `.safetensors` or a project `.npz`; None: the shipped weights.
 
     `config`: a ConfigDict, a config name/path, or None (the config stored in a
     project file, else `configs/xoftr_default.py`). `overrides`: dotted keys set
     on top of it, e.g. `{'preprocess.resize': 640, 'model.match_coarse.thr': 0.3}`.
-    The file is read once, within `max_bytes` (`checkpoint.DEFAULT_MAX_BYTES`).
-    Bad files are `checkpoint.CheckpointError`s, bad settings ValueErrors, each
-    naming the file or the key.
+    `device`: where the weights live and the model runs (`resolve_device`: a
+    `jax.Device`, 'cpu', 'gpu:1', ...; default JAX's default device). The file is
+    read once, within `max_bytes` (`checkpoint.DEFAULT_MAX_BYTES`). Bad files are
+    `checkpoint.CheckpointError`s, bad settings ValueErrors, each naming the file
+    or the key.
     """
     path = pretrained.path() if path is None else pathlib.Path(path)
     if not path.is_file():
@@ -275,7 +346,8 @@ class Matcher:
     if config is None:
       config = config_utils.on_defaults(weights.config or {})
     config = config_utils.apply_overrides(config, overrides)
-    return cls(weights.for_model(model_lib.variable_shapes(model_lib.build(config))), config)
+    return cls(weights.for_model(model_lib.variable_shapes(model_lib.build(config))), config,
+               device)
 
   def prepare(self, image: ImageLike):
     """-> (model input `[1, h, w, 1]`, scale `[1, 2]`, the original gray image)."""
@@ -283,48 +355,122 @@ class Matcher:
     resized, scale = resize_for_model(gray, self.config.preprocess.resize, self.config.preprocess.df)
     return resized[None, :, :, None], scale[None], gray
 
+  def _padded(self, x: np.ndarray):
+    """Resized input `[h, w]` -> (model input `[H, W]`, valid size `[2]` or None, coarse
+    mask `[H/8, W/8]` or None), by square padding or bucketing (module docstring)."""
+    if self.pad_square:
+      # The training data's padding (data.io, as io.prepare_gray pads) and coarse masks.
+      stride, side = self.config.model.resolution[0], max(x.shape)
+      mask = io.pad_bottom_right(np.ones(x.shape, bool), side)[::stride, ::stride]
+      return io.pad_bottom_right(x, side), None, mask
+    if self.bucket:
+      h, w = bucket_shape(x.shape, self.bucket)
+      return np.pad(x, ((0, h - x.shape[0]), (0, w - x.shape[1]))), np.array(x.shape, np.int32), None
+    return x, None, None
+
+  def _prepare_pair(self, index: int, image0: ImageLike, image1: ImageLike):
+    """A `_Prepared` pair, or None after a `DegenerateImageWarning` (module docstring)."""
+    inputs, scales, shapes, problems = [], [], [], []
+    for n, image in enumerate((image0, image1)):
+      x, scale, gray = self.prepare(image)
+      why = degenerate(gray, x[0, ..., 0])
+      if why:
+        name = f'image{n} {image}' if isinstance(image, (str, os.PathLike)) else f'image{n}'
+        problems.append(f'{name} {why}')
+      inputs.append(self._padded(x[0, ..., 0]))
+      scales.append(scale[0])
+      shapes.append(gray.shape)
+    for why in problems:
+      warnings.warn(f'{why}; no matches returned', DegenerateImageWarning, stacklevel=4)
+    return None if problems else _Prepared(index, inputs, scales, shapes)
+
+  def _dispatch(self, group: list, batch: int):
+    """Starts the model on `group` (one input shape, at most `batch` pairs; padded to
+    `batch` with copies of its last pair) -> (the pairs, device outputs)."""
+    full = group + [group[-1]] * (batch - len(group))
+    put = lambda name: (None if getattr(full[0], name) is None else
+                        jax.device_put(np.stack([getattr(p, name) for p in full]), self.device))
+    images = [jax.device_put(np.stack([getattr(p, n) for p in full])[..., None], self.device)
+              for n in ('x0', 'x1')]
+    run = self._executable(batch, *group[0].key)
+    out = run(self.variables, *images, put('scale0'), put('scale1'), put('size0'), put('size1'),
+              put('mask0'), put('mask1'))
+    return group, (out.keypoints0, out.keypoints1, out.confidence, out.valid,
+                   out.coarse.num_overflow)
+
+  def _results(self, group: list, outputs):
+    """Host results of a dispatched group: `(index, result)` per pair (see `match`)."""
+    kp0s, kp1s, confs, valids, overflows = jax.device_get(outputs)
+    for b, pair in enumerate(group):
+      valid, overflow = valids[b], int(overflows[b])
+      if overflow:
+        (log.warning if not self._overflow_warned else log.debug)(
+            '%d coarse candidates did not fit in max_matches=%d slots and were dropped '
+            '(lowest confidence first); raise config.model.match_coarse.max_matches (shown '
+            'once per Matcher; each result has num_overflow)',
+            overflow, self.config.model.match_coarse.max_matches)
+        self._overflow_warned = True
+      kp0, kp1 = kp0s[b][valid], kp1s[b][valid]
+      keep = inside(kp0, pair.shapes[0]) & inside(kp1, pair.shapes[1])
+      if not keep.all():
+        log.debug('%d matches with a keypoint outside its image dropped', int((~keep).sum()))
+      yield pair.index, {'keypoints0': kp0[keep], 'keypoints1': kp1[keep],
+                         'confidence': confs[b][valid][keep], 'num_overflow': np.int64(overflow)}
+
+  def match_iter(self, pairs, batch_size: int = 8):
+    """Matches `(image0, image1)` pairs (paths or arrays) -> yields `(index, result)` as
+    batches finish, in no fixed order; each result is what `match` gives for that pair.
+
+    Pairs are read one at a time and grouped by model input shape (after resize
+    and padding, so one group per pair of buckets); a group of `batch_size`
+    pairs is stacked and run on the device while the next pairs are read, at
+    most two batches in flight. A group left at the end runs at the smallest
+    power of two that holds it (at most `batch_size`), so a stream compiles at
+    most log2(batch_size) + 1 batch sizes per input shape.
+    """
+    if type(batch_size) is not int or batch_size < 1:
+      raise ValueError(f'batch_size must be a positive integer, got {batch_size!r}')
+    groups, pending = {}, collections.deque()
+    for index, pair in enumerate(pairs):
+      if not isinstance(pair, (tuple, list)) or len(pair) != 2:
+        raise ValueError(f'pair {index} must be (image0, image1), got {type(pair).__name__}')
+      prepared = self._prepare_pair(index, *pair)
+      if prepared is None:
+        yield index, _empty_result()
+        continue
+      group = groups.setdefault(prepared.key, [])
+      group.append(prepared)
+      if len(group) == batch_size:
+        pending.append(self._dispatch(groups.pop(prepared.key), batch_size))
+      while len(pending) > 1:
+        yield from self._results(*pending.popleft())
+    for group in groups.values():
+      pending.append(self._dispatch(group, min(batch_size, 1 << (len(group) - 1).bit_length())))
+      while len(pending) > 1:
+        yield from self._results(*pending.popleft())
+    while pending:
+      yield from self._results(*pending.popleft())
+
+  def match_batch(self, pairs, batch_size: int = 8) -> list[dict[str, np.ndarray]]:
+    """`match` for each `(image0, image1)` pair, batched (`match_iter`) -> results in the
+    order of `pairs`. `batch_indexes(results)` gives one kornia-style output."""
+    results = dict(self.match_iter(pairs, batch_size))
+    return [results[i] for i in range(len(results))]
+
+  def warmup(self, shapes, batch_size: int = 1) -> None:
+    """Compiles ahead for pairs of ORIGINAL image sizes `[((h0, w0), (h1, w1)), ...]`,
+    batches of `batch_size` (as `match_batch` runs full batches), so the first
+    `match` on them does not wait for the compiler."""
+    df, resize = self.config.preprocess.df, self.config.preprocess.resize
+    for pair in shapes:
+      inputs = [self._padded(resize_for_model(np.zeros(tuple(hw), np.float32), resize, df)[0])[0]
+                for hw in pair]
+      self._executable(batch_size, inputs[0].shape, inputs[1].shape)
+
   def match(self, image0: ImageLike, image1: ImageLike) -> dict[str, np.ndarray]:
     """Matches two images -> `keypoints0 [N, 2]`, `keypoints1 [N, 2]` (x, y, original
     pixels, inside the images), `confidence [N]` (only valid matches), plus
     `num_overflow` (coarse candidates that did not fit in `max_matches` slots; 0
     normally). A degenerate image (module docstring) gives a
     `DegenerateImageWarning` and no matches."""
-    x0, s0, g0 = self.prepare(image0)
-    x1, s1, g1 = self.prepare(image1)
-    problems = [(n, im, degenerate(g, x[0, ..., 0]))
-                for n, (im, g, x) in enumerate(((image0, g0, x0), (image1, g1, x1)))]
-    problems = [(n, im, why) for n, im, why in problems if why]
-    for n, im, why in problems:
-      name = f'image{n} {im}' if isinstance(im, (str, os.PathLike)) else f'image{n}'
-      warnings.warn(f'{name} {why}; no matches returned', DegenerateImageWarning, stacklevel=2)
-    if problems:
-      return _empty_result()
-    sizes = masks = (None, None)
-    if self.pad_square:
-      # The training data's padding (data.io, as io.prepare_gray pads) and coarse masks.
-      stride = self.config.model.resolution[0]
-      masks = tuple(io.pad_bottom_right(np.ones(x.shape[1:3], bool), max(x.shape[1:3]))
-                    [None, ::stride, ::stride] for x in (x0, x1))
-      x0, x1 = (io.pad_bottom_right(x[0, ..., 0], max(x.shape[1:3]))[None, ..., None]
-                for x in (x0, x1))
-    elif self.bucket:
-      pad = lambda x, hw: np.pad(x, ((0, 0), (0, hw[0] - x.shape[1]), (0, hw[1] - x.shape[2]), (0, 0)))
-      sizes = tuple(np.array([x.shape[1:3]], np.int32) for x in (x0, x1))
-      x0, x1 = (pad(x, bucket_shape(x.shape[1:3], self.bucket)) for x in (x0, x1))
-    out = self._call(jnp.asarray(x0), jnp.asarray(x1), s0, s1, *sizes, *masks)
-    valid = np.asarray(out.valid[0])
-    overflow = int(out.coarse.num_overflow[0])
-    if overflow:
-      log.warning('%d coarse candidates did not fit in max_matches=%d slots and were dropped '
-                  '(lowest confidence first); raise config.model.match_coarse.max_matches',
-                  overflow, self.config.model.match_coarse.max_matches)
-    kp0, kp1 = np.asarray(out.keypoints0[0])[valid], np.asarray(out.keypoints1[0])[valid]
-    keep = inside(kp0, g0.shape) & inside(kp1, g1.shape)
-    if not keep.all():
-      log.debug('%d matches with a keypoint outside its image dropped', int((~keep).sum()))
-    return {
-        'keypoints0': kp0[keep],
-        'keypoints1': kp1[keep],
-        'confidence': np.asarray(out.confidence[0])[valid][keep],
-        'num_overflow': np.int64(overflow),
-    }
+    return self.match_batch([(image0, image1)], batch_size=1)[0]
