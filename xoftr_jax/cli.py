@@ -1,8 +1,13 @@
-"""Command line: `python -m xoftr_jax match IMAGE0 IMAGE1 [...]` and `python -m xoftr_jax demo`.
+"""Command line: `xoftr-jax match IMAGE0 IMAGE1 [...]`, `xoftr-jax match --pairs PAIRS
+--output-dir DIR` and `xoftr-jax demo` (or `python -m xoftr_jax ...`).
 
 Without `--weights` the weights that ship with the package are used
-(docs/model_card.md). `demo` builds a visible / pseudo-thermal pair with a known
-homography (`xoftr_jax.demo`), matches it and prints the homography error.
+(docs/model_card.md). `--pairs` matches many pairs in batches
+(`Matcher.match_iter`), one .npz per pair. `demo` builds a visible /
+pseudo-thermal pair with a known homography (`xoftr_jax.demo`), matches it and
+prints the homography error. Compiled programs are kept in JAX's persistent
+cache (`JAX_COMPILATION_CACHE_DIR`, default ~/.cache/xoftr-jax/jax; set it
+empty to turn it off), so only the first run on a size waits for the compiler.
 
 Every failure is one line `error: ...` on stderr naming the file, key or flag,
 and exit status 2 (`--debug` shows the traceback instead). Flags are checked
@@ -13,6 +18,7 @@ is refused up front).
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import os
 import pathlib
@@ -24,6 +30,7 @@ import warnings
 
 import numpy as np
 
+import xoftr_jax
 from xoftr_jax import config_utils
 
 
@@ -84,8 +91,59 @@ def _check_input(flag: str, path) -> None:
     raise UsageError(f'{flag} {path}: does not exist or is not a file')
 
 
+def read_pairs(path: str) -> list[tuple[str, str]]:
+  """A pairs file: one `IMAGE0 IMAGE1` per line (whitespace between; blank lines and
+  `#` comments skipped), relative paths from the file's directory; every image must
+  exist (UsageError naming the line)."""
+  file = pathlib.Path(path)
+  _check_input('--pairs', path)
+  pairs = []
+  for n, line in enumerate(file.read_text().splitlines(), 1):
+    fields = line.split('#', 1)[0].split()
+    if not fields:
+      continue
+    if len(fields) != 2:
+      raise UsageError(f'--pairs {path}, line {n}: expected two image paths, got {len(fields)} '
+                       'fields')
+    pair = tuple(str(file.parent / f) for f in fields)
+    for image in pair:
+      if not pathlib.Path(image).is_file():
+        raise UsageError(f'--pairs {path}, line {n}: {image} does not exist or is not a file')
+    pairs.append(pair)
+  if not pairs:
+    raise UsageError(f'--pairs {path}: no pairs in the file')
+  return pairs
+
+
+def _check_pairs_mode(args) -> None:
+  """`match` takes two images or `--pairs` with `--output-dir`, not both."""
+  if args.pairs is None:
+    if args.image0 is None or args.image1 is None:
+      raise UsageError('match needs IMAGE0 IMAGE1, or --pairs FILE --output-dir DIR')
+    if args.output_dir:
+      raise UsageError('--output-dir goes with --pairs (use --output for one pair)')
+    return
+  if args.image0 is not None:
+    raise UsageError('give IMAGE0 IMAGE1 or --pairs, not both')
+  if args.output or args.plot:
+    raise UsageError('--output and --plot are for one pair; --pairs writes to --output-dir')
+  if not args.output_dir:
+    raise UsageError('--pairs needs --output-dir DIR (one .npz per pair)')
+  out = pathlib.Path(args.output_dir)
+  if out.exists() and not out.is_dir():
+    raise UsageError(f'--output-dir {out}: exists and is not a directory')
+  if not out.parent.is_dir():
+    raise UsageError(f'--output-dir {out}: the directory {out.parent} does not exist')
+  out.mkdir(exist_ok=True)
+  if not os.access(out, os.W_OK | os.X_OK):
+    raise UsageError(f'--output-dir {out}: not writable')
+  args.pair_list = read_pairs(args.pairs)
+
+
 def _check_paths(args) -> None:
   """All paths before any work: inputs exist, outputs can be written."""
+  if args.command == 'match':
+    _check_pairs_mode(args)
   images = [getattr(args, n, None) for n in ('image0', 'image1', 'image')]
   if args.weights is not None and not pathlib.Path(args.weights).is_file():
     from xoftr_jax import api  # pylint: disable=import-outside-toplevel
@@ -118,39 +176,80 @@ def _matcher(args):
                                      {k: v for k, v in options.items() if v is not None})
 
 
-def _write_matches(path: str, result) -> None:
-  """The matches as an .npz at exactly `path` (written whole, then renamed into place)."""
+def _write_matches(path, result, **extra) -> None:
+  """The matches (and `extra` arrays) as an .npz at exactly `path` (written whole, then
+  renamed into place)."""
   out = pathlib.Path(path)
   fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f'.{out.name}.', suffix='.tmp')
   try:
     with os.fdopen(fd, 'wb') as f:
       np.savez(f, keypoints0=result['keypoints0'], keypoints1=result['keypoints1'],
-               confidence=result['confidence'])
+               confidence=result['confidence'], **extra)
     os.replace(tmp, out)
   except BaseException:
     os.unlink(tmp)
     raise
 
 
+def _verify(args, result):
+  """`geometry.verify` of a result with `--ransac`, else None."""
+  if not args.ransac:
+    return None
+  from xoftr_jax import geometry  # pylint: disable=import-outside-toplevel
+  return geometry.verify(result['keypoints0'], result['keypoints1'], args.ransac,
+                         threshold=args.ransac_threshold)
+
+
 def _report(args, result, seconds: float, image0, image1, text=None) -> None:
   n = len(result['confidence'])
-  print(f'{n} matches ({seconds:.2f} s including compilation)')
-  if result['num_overflow']:
-    print(f"warning: {int(result['num_overflow'])} coarse candidates exceeded --max-matches")
+  verified = _verify(args, result)
+  inliers = (f", {verified['num_inliers']} inliers ({args.ransac}, {args.ransac_threshold:g} px)"
+             if verified else '')
+  print(f'{n} matches{inliers} ({seconds:.2f} s including compilation)')
+  extra = {'inliers': verified['inliers']} if verified else {}
   if args.output:
-    _write_matches(args.output, result)
+    _write_matches(args.output, result, **extra)
     print(f'matches written to {args.output}')
   if args.plot:
     from xoftr_jax import visualize  # pylint: disable=import-outside-toplevel
     visualize.save_matches(args.plot, image0, image1, result['keypoints0'],
-                           result['keypoints1'], result['confidence'], text=text)
+                           result['keypoints1'], result['confidence'], text=text, **extra)
     print(f'match picture written to {args.plot}')
 
 
+def _match_pairs(args, matcher) -> None:
+  """`--pairs`: batches through `Matcher.match_iter`, one .npz per pair in `--output-dir`
+  (`NNNNN_STEM0_STEM1.npz`, NNNNN the pair's place in the file), a progress bar."""
+  from tqdm import tqdm  # pylint: disable=import-outside-toplevel
+  pairs, out = args.pair_list, pathlib.Path(args.output_dir)
+  width = max(5, len(str(len(pairs) - 1)))
+  matches = inliers = 0
+  t0 = time.perf_counter()
+  with tqdm(total=len(pairs), unit='pair', file=sys.stderr, dynamic_ncols=True) as bar:
+    for i, result in matcher.match_iter(pairs, args.batch_size):
+      verified = _verify(args, result)
+      extra = {'inliers': verified['inliers']} if verified else {}
+      stems = '_'.join(pathlib.Path(p).stem for p in pairs[i])
+      _write_matches(out / f'{i:0{width}d}_{stems}.npz', result, image0=pairs[i][0],
+                     image1=pairs[i][1], **extra)
+      matches += len(result['confidence'])
+      inliers += verified['num_inliers'] if verified else 0
+      bar.update()
+  seconds = time.perf_counter() - t0
+  counts = f'{matches / len(pairs):.1f} matches'
+  if args.ransac:
+    counts += f', {inliers / len(pairs):.1f} inliers ({args.ransac})'
+  print(f'{len(pairs)} pairs, {counts} per pair on average, {seconds:.1f} s '
+        f'({len(pairs) / seconds:.2f} pairs/s including compilation); written to {out}')
+
+
 def _match(args) -> None:
+  matcher = _matcher(args)
+  if args.pairs is not None:
+    _match_pairs(args, matcher)
+    return
   from xoftr_jax import api  # pylint: disable=import-outside-toplevel
   image0, image1 = api.load_image(args.image0), api.load_image(args.image1)
-  matcher = _matcher(args)
   t0 = time.perf_counter()
   result = matcher.match(args.image0, args.image1)
   _report(args, result, time.perf_counter() - t0, image0, image1)
@@ -170,44 +269,84 @@ def _demo(args) -> None:
   print('\n'.join(lines))
 
 
-def _add_model_options(p: argparse.ArgumentParser) -> None:
-  p.add_argument('--weights', help='official .ckpt or converted .npz weights (default: the '
-                 'shipped weights, docs/model_card.md)')
+def _help_defaults() -> dict:
+  """{setting: 'the shipped weights' value, official weights' value'} for the help texts,
+  read from the shipped weights' stored config and configs/xoftr_default.py."""
+  from xoftr_jax import pretrained  # pylint: disable=import-outside-toplevel
+  official = config_utils.load_config('xoftr_default')
+  try:
+    shipped = pretrained.stored_config()
+  except (OSError, ValueError, KeyError):   # an incomplete install: the error comes at load
+    shipped = None
+  keys = {'resize': ('preprocess', 'resize'), 'coarse': ('model', 'match_coarse', 'thr'),
+          'fine': ('model', 'fine', 'thr'), 'max_matches': ('model', 'match_coarse', 'max_matches')}
+  def value(config, path):
+    for key in path:
+      config = config[key]
+    return config
+  return {name: (f'default: the config stored with the weights, {value(shipped, path)} for the '
+                 f'shipped ones, {value(official, path)} for official .ckpt/.safetensors '
+                 '(xoftr_default)' if shipped else
+                 f'default: the config stored with the weights, else {value(official, path)}')
+          for name, path in keys.items()}
+
+
+def _add_model_options(p: argparse.ArgumentParser, defaults: dict) -> None:
+  p.add_argument('--weights', help='official .ckpt, .safetensors (with or without the '
+                 "'matcher.' prefix) or converted .npz weights (default: the shipped weights, "
+                 'docs/model_card.md)')
   p.add_argument('--config', help='config name in configs/ or path (default: the one stored '
                  'in a .npz, else xoftr_default)')
   p.add_argument('--resize', type=int_flag(0, config_utils.MAX_SIDE),
-                 help="longer side for the model (default: the config's preprocess.resize, "
-                 f'640 for official weights; 0: native size, a multiple of 8; at most '
-                 f'{config_utils.MAX_SIDE})')
+                 help=f"longer side for the model ({defaults['resize']}; 0: native size, a "
+                 f'multiple of 8; at most {config_utils.MAX_SIDE})')
   p.add_argument('--coarse-threshold', type=unit_flag(),
-                 help='coarse confidence threshold in [0, 1] (0.3)')
+                 help=f"coarse confidence threshold in [0, 1] ({defaults['coarse']})")
   p.add_argument('--fine-threshold', type=unit_flag(),
-                 help='fine confidence threshold in [0, 1] (0.1)')
+                 help=f"fine confidence threshold in [0, 1] ({defaults['fine']})")
   p.add_argument('--max-matches', type=int_flag(1, config_utils.MAX_MATCHES),
-                 help=f'coarse match slots per pair, 1 to {config_utils.MAX_MATCHES} (clamped to '
-                 'the candidates an image pair can have)')
-  p.add_argument('--output', help='write keypoints0, keypoints1, confidence as an .npz to '
-                 'exactly this path')
+                 help=f'coarse match slots per pair, 1 to {config_utils.MAX_MATCHES}, clamped '
+                 f"to the candidates an image pair can have ({defaults['max_matches']})")
+  p.add_argument('--ransac', choices=('homography', 'fundamental'),
+                 help='verify the matches with a MAGSAC++ homography or fundamental matrix '
+                 '(xoftr_jax.geometry.verify): the summary counts inliers, --output and '
+                 '--output-dir files get an inliers mask, --plot draws the inliers')
+  p.add_argument('--ransac-threshold', type=_flag_type(float, lambda v: math.isfinite(v) and v > 0,
+                                                       'a positive number'), default=3.0,
+                 help='--ransac error threshold in pixels (default: %(default)s)')
+  p.add_argument('--output', help='write keypoints0, keypoints1, confidence (and inliers) as '
+                 'an .npz to exactly this path')
   p.add_argument('--plot', help='write a match picture (.png or .jpg) here')
   p.add_argument('--debug', action='store_true', help='show the traceback of an error')
 
 
 def build_parser() -> argparse.ArgumentParser:
-  parser = ArgumentParser(prog='python -m xoftr_jax', description=__doc__,
+  parser = ArgumentParser(prog='xoftr-jax', description=__doc__,
                           formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument('--version', action='version', version=f'%(prog)s {xoftr_jax.__version__}')
   sub = parser.add_subparsers(dest='command', required=True, parser_class=ArgumentParser)
-  m = sub.add_parser('match', help='match two images')
-  m.add_argument('image0')
-  m.add_argument('image1')
-  _add_model_options(m)
+  defaults = _help_defaults()
+  m = sub.add_parser('match', help='match two images, or the pairs of a pairs file')
+  m.add_argument('image0', nargs='?', help='first image (e.g. visible), a path OpenCV reads; '
+                 '16-bit files keep their depth')
+  m.add_argument('image1', nargs='?', help='second image (e.g. thermal)')
+  m.add_argument('--pairs', help='a text file of pairs, one "IMAGE0 IMAGE1" a line (relative '
+                 'paths from the file\'s directory; # comments), matched in batches')
+  m.add_argument('--output-dir', help='with --pairs: one .npz per pair here (created if missing)')
+  m.add_argument('--batch-size', type=int_flag(1, 256), default=4,
+                 help='with --pairs: pairs of one input size stacked per model call '
+                 '(default: %(default)s)')
+  _add_model_options(m, defaults)
   m.set_defaults(func=_match)
   d = sub.add_parser('demo', help='match a visible photo with its pseudo-thermal rendering under '
                      'a random homography and print the homography error')
   d.add_argument('--image', help="RGB photo (default: scikit-image's bundled motorcycle_left.png)")
   d.add_argument('--seed', type=int_flag(0, 2 ** 32 - 1),
                  help='pseudo-thermal rendering and homography (default: xoftr_jax.demo.SEED)')
-  _add_model_options(d)
+  _add_model_options(d, defaults)
   d.set_defaults(func=_demo)
+  for name, (_, text) in TOOLS.items():
+    sub.add_parser(name, help=f'{text}; {name} --help for its options', add_help=False)
   return parser
 
 
@@ -240,17 +379,64 @@ def run(func, args, debug: bool) -> int:
   return 0
 
 
+class _OneLineLog(logging.Formatter):
+  """The API's log lines as `note: ...` (compiling) or `warning: ...` (overflow)."""
+
+  def format(self, record):
+    return f"{'note' if record.levelno < logging.WARNING else 'warning'}: {record.getMessage()}"
+
+
+def _default_compilation_cache() -> None:
+  """JAX's persistent compilation cache at ~/.cache/xoftr-jax/jax unless
+  JAX_COMPILATION_CACHE_DIR is set (empty: off). Before JAX is imported."""
+  if 'JAX_COMPILATION_CACHE_DIR' not in os.environ:
+    base = pathlib.Path(os.environ.get('XDG_CACHE_HOME') or pathlib.Path.home() / '.cache')
+    os.environ['JAX_COMPILATION_CACHE_DIR'] = str(base / 'xoftr-jax' / 'jax')
+
+
+# `xoftr-jax NAME ARGS...` runs the script tools/<module>.py, installed as xoftr_jax.tools.
+TOOLS = {'convert': ('convert_weights', 'convert an official .ckpt / .safetensors or a train.py '
+                     'run to the project .npz'),
+         'eval-homography': ('eval_homography', 'the homography benchmark (tools/eval_homography.py)'),
+         'eval-pose': ('eval_pose', 'the relative pose benchmark (tools/eval_pose.py)')}
+
+
+def run_tool(name: str, argv) -> int:
+  """`main(argv)` of the tool `name` (`TOOLS`) -> its exit status."""
+  import importlib  # pylint: disable=import-outside-toplevel
+  module = importlib.import_module(f'xoftr_jax.tools.{TOOLS[name][0]}')
+  return module.main(list(argv)) or 0
+
+
 def main(argv=None) -> int:
+  """The command line; `argv=None` (the console script) also turns on the persistent
+  compilation cache (`_default_compilation_cache`)."""
+  if argv is None:
+    _default_compilation_cache()
   argv = sys.argv[1:] if argv is None else list(argv)
+  if argv and argv[0] in TOOLS:
+    return run_tool(argv[0], argv[1:])
   debug = '--debug' in argv
   try:
     args = build_parser().parse_args(argv)
   except UsageError as e:
     print(one_line(e), file=sys.stderr)
     return 2
-  with warnings.catch_warnings():
-    warnings.showwarning = _show_warning
-    def work(args):
-      _check_paths(args)
-      args.func(args)
-    return run(work, args, debug)
+  handler = logging.StreamHandler(sys.stderr)
+  handler.setFormatter(_OneLineLog())
+  logger = logging.getLogger('xoftr_jax.api')
+  level, propagate = logger.level, logger.propagate
+  logger.addHandler(handler)
+  logger.setLevel(logging.INFO)
+  logger.propagate = False
+  try:
+    with warnings.catch_warnings():
+      warnings.showwarning = _show_warning
+      def work(args):
+        _check_paths(args)
+        args.func(args)
+      return run(work, args, debug)
+  finally:
+    logger.removeHandler(handler)
+    logger.setLevel(level)
+    logger.propagate = propagate

@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import pathlib
 
 WEIGHTS_DIR = pathlib.Path(__file__).resolve().parent / 'weights'
+# `checkpoint.FORMAT_KEY`, repeated so that `stored_config` (the CLI's help) needs no JAX.
+FORMAT_KEY = '__xoftr_jax__'
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,3 +56,11 @@ def path(name: str = DEFAULT) -> pathlib.Path:
     raise ValueError(f'the shipped weights file {file} is corrupt: SHA-256 {found}, expected '
                      f'{entry.sha256} (reinstall xoftr-jax)')
   return file
+
+
+def stored_config(name: str = DEFAULT) -> dict:
+  """The config stored in the shipped weights `name` (a plain dict; the CLI's help
+  shows its defaults). Reads the verified file's header only; no JAX import."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  with np.load(path(name), allow_pickle=False) as z:
+    return json.loads(str(z[FORMAT_KEY][()]))['config']

@@ -1,0 +1,105 @@
+"""The command line: --pairs / --output-dir, --ransac, help defaults, --version, lazy imports."""
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from xoftr_jax import cli, pretrained
+
+
+def textured(h, w, seed):
+  rng = np.random.default_rng(seed)
+  return cv2.GaussianBlur((rng.random((h, w)) * 255).astype(np.uint8), (5, 5), 1.5)
+
+
+@pytest.fixture
+def images(tmp_path):
+  (tmp_path / 'img').mkdir()
+  paths = []
+  for n in range(4):
+    paths.append(tmp_path / 'img' / f'im{n}.png')
+    cv2.imwrite(str(paths[-1]), textured(48, 64, n))
+  return paths
+
+
+def test_pairs_write_one_npz_per_pair_with_inliers(tmp_path, images, fixtures_dir, capsys):
+  pairs = tmp_path / 'pairs.txt'
+  pairs.write_text('# visible thermal\nimg/im0.png img/im1.png\n\nimg/im2.png img/im3.png  # two\n'
+                   'img/im1.png img/im2.png\nimg/im3.png img/im0.png\n')
+  code = cli.main(['match', '--pairs', str(pairs), '--output-dir', str(tmp_path / 'out'),
+                   '--batch-size', '2', '--ransac', 'homography', '--resize', '64',
+                   '--coarse-threshold', '0', '--fine-threshold', '0', '--max-matches', '16',
+                   '--weights', str(fixtures_dir / 'xoftr_small_random.ckpt'), '--config',
+                   'xoftr_small'])
+  captured = capsys.readouterr()
+  assert code == 0, captured.err
+  files = sorted((tmp_path / 'out').iterdir())
+  assert [f.name for f in files] == ['00000_im0_im1.npz', '00001_im2_im3.npz',
+                                     '00002_im1_im2.npz', '00003_im3_im0.npz']
+  total = 0
+  for f in files:
+    with np.load(f) as z:
+      n = len(z['confidence'])
+      assert z['keypoints0'].shape == z['keypoints1'].shape == (n, 2)
+      assert z['inliers'].shape == (n,) and z['inliers'].dtype == bool
+      assert str(z['image0']).startswith(str(tmp_path / 'img'))
+      total += n
+  assert total > 0
+  assert '4 pairs' in captured.out and 'inliers (homography)' in captured.out
+  assert 'pairs/s' in captured.out and 'note: compiling' in captured.err
+
+
+@pytest.mark.parametrize('args, match', [
+    (['--pairs', 'pairs.txt'], '--pairs needs --output-dir'),
+    (['a.png', 'b.png', '--pairs', 'pairs.txt', '--output-dir', 'o'], 'not both'),
+    (['--pairs', 'pairs.txt', '--output-dir', 'o', '--plot', 'p.png'], 'for one pair'),
+    (['a.png'], 'needs IMAGE0 IMAGE1'),
+    (['--pairs', 'bad.txt', '--output-dir', 'o'], 'line 2: expected two image paths'),
+    (['--pairs', 'missing.txt', '--output-dir', 'o'], r'line 1: .*nope\.png does not exist'),
+    (['--pairs', 'empty.txt', '--output-dir', 'o'], 'no pairs in the file'),
+    (['--pairs', 'pairs.txt', '--output-dir', 'pairs.txt'], 'is not a directory'),
+    (['--pairs', 'pairs.txt', '--output-dir', 'o', '--ransac', 'affine'], 'invalid choice'),
+    (['a.png', 'b.png', '--ransac-threshold', '-1'], 'must be a positive number'),
+])
+def test_pairs_usage_errors_are_one_line(tmp_path, images, monkeypatch, capsys, args, match):
+  monkeypatch.chdir(tmp_path)
+  (tmp_path / 'pairs.txt').write_text('img/im0.png img/im1.png\n')
+  (tmp_path / 'bad.txt').write_text('img/im0.png img/im1.png\nimg/im0.png\n')
+  (tmp_path / 'missing.txt').write_text('img/im0.png img/nope.png\n')
+  (tmp_path / 'empty.txt').write_text('# nothing\n')
+  for name in ('a.png', 'b.png'):
+    cv2.imwrite(name, textured(48, 64, 0))
+  assert cli.main(['match', *args]) == 2
+  err = capsys.readouterr().err.strip()
+  assert '\n' not in err and err.startswith('error: ')
+  assert __import__('re').search(match, err), err
+
+
+def test_help_shows_the_stored_defaults_and_version(capsys):
+  with pytest.raises(SystemExit):
+    cli.main(['match', '--help'])
+  text = ' '.join(capsys.readouterr().out.split())
+  fine = pretrained.stored_config()['model']['fine']['thr']
+  assert f'{fine} for the shipped ones, 0.1 for official' in text
+  assert '2048 for the shipped ones' in text and 'first image' in text
+  with pytest.raises(SystemExit):
+    cli.main(['--version'])
+  assert capsys.readouterr().out.strip() == f"xoftr-jax {__import__('xoftr_jax').__version__}"
+
+
+def test_the_command_line_imports_no_jax_until_it_matches():
+  code = ('import sys, xoftr_jax.cli as c; p = c.build_parser(); '
+          "print(sorted(m for m in ('jax', 'flax', 'grain', 'orbax', 'h5py', 'tqdm') if m in sys.modules))")
+  out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
+  assert out.stdout.strip() == '[]'
+
+
+def test_tools_run_as_subcommands(tmp_path, capsys):
+  """`xoftr-jax convert ...` is tools/convert_weights.py, installed as xoftr_jax.tools."""
+  assert cli.main(['convert', str(tmp_path / 'in.ckpt'), str(tmp_path / 'out.txt')]) == 2
+  assert 'must end in .npz' in capsys.readouterr().err
+  with pytest.raises(SystemExit):
+    cli.main(['eval-pose', '--help'])
+  assert 'usage' in capsys.readouterr().out
