@@ -52,46 +52,13 @@ class LoFTREncoderLayer(nn.Module):
     return x + layer_norm('norm2')(msg)
 
 
-def _period(names: Sequence[str]) -> int:
-  """Length of the shortest unit that `names` repeats (`('self', 'cross') * 4` -> 2)."""
-  n = len(names)
-  return next(p for p in range(1, n + 1) if n % p == 0 and tuple(names) == tuple(names[:p]) * (n // p))
-
-
 class LocalFeatureTransformer(nn.Module):
   """Interleaved self/cross layers. In a cross layer image1 attends to the
-  ALREADY UPDATED image0 features, as in the official code.
-
-  Speed-up (same maths, same operations): the layers run as a `lax.scan` over
-  the repeats of their unit (`('self', 'cross') * 4`: 4 iterations of one
-  self and one cross layer, the layers' parameters stacked), so the compiled
-  program holds one unit instead of every layer (the training step compiles
-  several times faster). A self layer takes both images as one batch when
-  they have the same shape (one product of twice the rows instead of two).
-  Parameters keep the per-layer names `layers_{n}` (checkpoints unchanged);
-  initialisation creates them with the plain loop.
-  """
+  ALREADY UPDATED image0 features, as in the official code."""
   d_model: int
   nhead: int
   layer_names: Sequence[str]
   attention: str = 'linear'
-
-  def _layer(self, name, params, feat0, feat1, mask0, mask1):
-    """One layer `name` ('self' / 'cross') on both images with parameters `params`
-    (None: the bound submodule, creating them)."""
-    layer = LoFTREncoderLayer(self.d_model, self.nhead, parent=None)
-    apply = lambda *a: layer.apply({'params': params}, *a)
-    if name == 'self':
-      if feat0.shape == feat1.shape and mask0.shape == mask1.shape:
-        b = feat0.shape[0]
-        both, masks = jnp.concatenate([feat0, feat1]), jnp.concatenate([mask0, mask1])
-        out = apply(both, both, masks, masks)
-        return out[:b], out[b:]
-      return apply(feat0, feat0, mask0, mask0), apply(feat1, feat1, mask1, mask1)
-    if name == 'cross':
-      feat0 = apply(feat0, feat1, mask0, mask1)
-      return feat0, apply(feat1, feat0, mask1, mask0)
-    raise ValueError(f"unknown coarse layer name {name!r} (expected 'self' or 'cross')")
 
   @nn.compact
   def __call__(self, feat0, feat1, mask0, mask1):
@@ -101,30 +68,16 @@ class LocalFeatureTransformer(nn.Module):
     if feat0.shape[-1] != self.d_model:
       raise ValueError(f'coarse features have {feat0.shape[-1]} channels, '
                        f'the transformer expects d_model={self.d_model}')
-    names = tuple(self.layer_names)
-    if self.is_initializing():   # creates layers_{n}'s parameters
-      x = feat0
-      for n, name in enumerate(names):
-        layer = LoFTREncoderLayer(self.d_model, self.nhead, name=f'layers_{n}')
-        if name not in ('self', 'cross'):
-          raise ValueError(f"unknown coarse layer name {name!r} (expected 'self' or 'cross')")
-        x = layer(x, x, mask0, mask0)
-      return feat0, feat1
-    period = _period(names)
-    params = self.variables['params']
-    # [repeats, ...] parameters of each position in the unit.
-    stacked = [jax.tree.map(lambda *a: jnp.stack(a),
-                            *(params[f'layers_{n}'] for n in range(pos, len(names), period)))
-               for pos in range(period)]
-
-    def unit(carry, unit_params):
-      f0, f1 = carry
-      first = None
-      for name, p in zip(names[:period], unit_params):
-        f0, f1 = self._layer(name, p, f0, f1, mask0, mask1)
-        first = f0 if first is None else first
-      return (f0, f1), first
-
-    (feat0, feat1), firsts = jax.lax.scan(unit, (feat0, feat1), stacked)
-    self.sow('intermediates', 'feat_c0_loftr_layer0', firsts[0])
+    for n, name in enumerate(self.layer_names):
+      layer = LoFTREncoderLayer(self.d_model, self.nhead, name=f'layers_{n}')
+      if name == 'self':
+        feat0 = layer(feat0, feat0, mask0, mask0)
+        feat1 = layer(feat1, feat1, mask1, mask1)
+      elif name == 'cross':
+        feat0 = layer(feat0, feat1, mask0, mask1)
+        feat1 = layer(feat1, feat0, mask1, mask0)
+      else:
+        raise ValueError(f"unknown coarse layer name {name!r} (expected 'self' or 'cross')")
+      if n == 0:
+        self.sow('intermediates', 'feat_c0_loftr_layer0', feat0)
     return feat0, feat1
