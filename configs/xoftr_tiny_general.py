@@ -1,16 +1,15 @@
-"""Stage 2 of the shipped weights: the tiny XoFTR fine-tuned on a broad family of geometry.
+"""The tiny XoFTR on a broad family of geometry (issue #14): fine-tuned or from scratch.
 
-Stage 1 (`configs/xoftr_tiny_roadscene.py`, 7000 steps) learned one geometry,
-the paper's centred random homography, and could not match an image with
-itself (docs/model_card.md, "Why stage 1 failed"). This stage starts from its
-run and trains on:
-* geometry from a mixture of families (`GEOMETRY`): identity, near identity,
+Stage 1 (`configs/xoftr_tiny_roadscene.py`, 7000 steps, the shipped file)
+learned one geometry, the paper's centred random homography, and could not
+match an image with itself (docs/model_card.md). These recipes train on:
+* geometry from a mixture of families (`_geometry`): identity, near identity,
   the paper's centred family, perspective anchored at the image origin, zoom
-  0.5-2x at any position (a narrower or wider thermal field of view), and
+  at any position (a narrower or wider thermal field of view), and
   translations up to 30% of the image;
 * photometric changes on both images (gamma, contrast, blur, noise) and
   white-hot/black-hot inversion of the thermal side;
-* negatives: 8% of pairs have an unrelated or featureless image1 and no
+* negatives: a share of pairs have an unrelated or featureless image1 and no
   correspondence, with a focal negative loss on cells without a correspondence
   (`loss.coarse_unmatched_weight`, not official) so the confidence of such
   cells is trained down;
@@ -18,19 +17,28 @@ run and trains on:
   METU-VisTIR visible images rendered pseudo-thermal) plus the METU-VisTIR
   thermal images against themselves. The RoadScene test split is never read.
 
-  python train.py --config configs/xoftr_tiny_general.py --workdir runs/general
-  python tools/convert_weights.py runs/general general.npz \\
+Variants (`--config configs/xoftr_tiny_general.py:<variant>`, `VARIANTS`):
+* broad, conservative: 1100 steps fine-tuned from the shipped file. Both fixed
+  the self, identity and negative pairs and both lost stage 1's accuracy on the
+  paper's family within 100 steps, while the same fine-tuning on stage 1's own
+  data keeps it (docs/model_card.md, "Stage 2"): not shipped.
+* scratch: the broad family from random weights with stage 1's schedule
+  (7000 steps, lr 1e-3 at batch 4), so correspondence is learned with no
+  displacement prior to unlearn;
+* mim: the same from the last step of the MIM pretraining run
+  (configs/xoftr_tiny_mim.py, workdir `MIM_RUN`): the paper's ablation is
+  'mim' against 'scratch' at equal steps.
+
+  python train.py --config configs/xoftr_tiny_general.py:scratch --workdir runs/general_scratch
+  python train.py --config configs/xoftr_tiny_mim.py --workdir runs/mim_tiny
+  python train.py --config configs/xoftr_tiny_general.py:mim --workdir runs/general_mim
+  python tools/convert_weights.py runs/general_scratch general.npz \\
       --set preprocess.pad_square=True --set model.match_coarse.border_rm=0 \\
       --set model.fine.thr=0.05
-
-Status (docs/model_card.md, "Stage 2"): run to step 1100 once; it fixed the
-self, identity and negative pairs but lost most of stage 1's accuracy on the
-paper's family and its confidences collapsed, so it is NOT shipped. Resume with
-a larger `total_steps` only after the ablations listed there.
 """
 import ml_collections
 
-from xoftr_jax.configs import data_presets, xoftr_tiny_roadscene
+from xoftr_jax.configs import data_presets, training_common, xoftr_tiny_roadscene
 
 SHARED_DATA = xoftr_tiny_roadscene.SHARED_DATA
 SIZE = xoftr_tiny_roadscene.SIZE
@@ -54,19 +62,26 @@ def _geometry(paper: float, zoom: tuple[float, float]) -> dict:
   }
 
 
-# The two recipes (`--config configs/xoftr_tiny_general.py:<variant>`):
-# * broad: the first run (paper family 20%, zoom 0.5-2x, 8% negatives, unmatched
-#   weight 4, lr 5e-4 at batch 4);
-# * conservative: the model card's next ablations at once, to keep stage 1's
-#   accuracy on the paper's family: that family at 40%, zoom 0.7-1.4x (no
-#   one-to-four cells), 4% negatives, unmatched weight 1, polarity inversion
-#   15%, lr 2e-4 at batch 4.
+# The recipes. `init`: 'stage1' (the shipped file, 1100 steps at a fine-tuning
+# lr) or 'scratch' (random weights, stage 1's schedule and length).
+# * broad: the first run (paper family 20%, zoom 0.5-2x, 8% negatives,
+#   unmatched weight 4, lr 5e-4 at batch 4);
+# * conservative: the model card's next ablations at once: paper family 40%,
+#   zoom 0.7-1.4x (no one-to-four cells), 4% negatives, unmatched weight 1,
+#   inversion 15%, lr 2e-4 at batch 4;
+# * scratch: paper family 40%, zoom 0.5-2x, 5% negatives, unmatched weight 1,
+#   inversion 30%, from random weights.
 VARIANTS = {
-    'broad': dict(paper=0.2, zoom=(0.5, 2.0), negative_prob=0.08, thermal_invert_prob=0.3,
-                  unmatched_weight=4.0, canonical_lr=8e-3),
-    'conservative': dict(paper=0.4, zoom=(0.7, 1.4), negative_prob=0.04,
+    'broad': dict(init='stage1', paper=0.2, zoom=(0.5, 2.0), negative_prob=0.08,
+                  thermal_invert_prob=0.3, unmatched_weight=4.0, canonical_lr=8e-3),
+    'conservative': dict(init='stage1', paper=0.4, zoom=(0.7, 1.4), negative_prob=0.04,
                          thermal_invert_prob=0.15, unmatched_weight=1.0, canonical_lr=3.2e-3),
+    'scratch': dict(init='scratch', paper=0.4, zoom=(0.5, 2.0), negative_prob=0.05,
+                    thermal_invert_prob=0.3, unmatched_weight=1.0, canonical_lr=1.6e-2),
 }
+# The MIM arm of the paper's ablation: 'scratch' from the MIM run's last step.
+VARIANTS['mim'] = dict(VARIANTS['scratch'], init='mim')
+MIM_RUN = 'runs/mim_tiny'              # configs/xoftr_tiny_mim.py's workdir
 
 
 def get_config(variant: str = 'broad'):
@@ -78,16 +93,21 @@ def get_config(variant: str = 'broad'):
   augment = dict(geometry=geometry, photometric=True,
                  thermal_invert_prob=v['thermal_invert_prob'], negative_prob=v['negative_prob'])
   config = xoftr_tiny_roadscene.get_config()
-  # Stage 1's last step: the shipped file (bit-identical to runs/tiny's step 7000).
-  config.init_from = 'xoftr_jax/weights/xoftr_tiny_roadscene.npz'
-  config.total_steps = 1100
   config.seed = 1
   config.loss.coarse_unmatched_weight = v['unmatched_weight']
   optim = config.optim
   optim.canonical_lr = v['canonical_lr']   # true lr = canonical * batch 4 / 64
-  optim.warmup_step = 100
-  optim.warmup_ratio = 0.1
-  optim.milestones = (5, 8)            # epochs of 123 steps: halve at steps 615 and 984
+  if v['init'] == 'stage1':
+    # Stage 1's last step: the shipped file (bit-identical to runs/tiny's step 7000).
+    config.init_from = 'xoftr_jax/weights/xoftr_tiny_roadscene.npz'
+    config.total_steps = 1100
+    optim.warmup_step = 100
+    optim.milestones = (5, 8)          # epochs of 123 steps: halve at steps 615 and 984
+  elif v['init'] == 'mim':
+    config.init_from = MIM_RUN
+    config.init_dont_load = training_common.FROM_MIM_DONT_LOAD
+  # 'scratch' and 'mim' keep stage 1's length, warm-up (150 steps) and milestones (18, 21, 42, 57),
+  # epochs of 123 steps here: halve at steps 2214, 2583 and 5166.
 
   train = config.data.train
   train.seed = 67

@@ -13,18 +13,15 @@ half of that ablation, at the scale of the shipped recipe
   in steps (`warmup_scaling='none'`: the official scaling by the batch would
   give 20,000 steps), halved after the epochs listed (epochs of 42 steps).
 
-The ablation (docs/model_card.md, "MIM pretraining"): fine-tune with the
-shipped recipe for the same number of steps from this run and from scratch
-(init_from is strict: the matching heads and the MIM-only variables are named,
+The ablation (docs/model_card.md, "MIM pretraining"): the broad-family recipe
+from this run's last step and from scratch, compared at equal steps on the
+train split (configs/xoftr_tiny_general.py, variants 'mim' and 'scratch';
+init_from is strict, the MIM-only variables are named by
 `training_common.FROM_MIM_DONT_LOAD`):
 
   python train.py --config configs/xoftr_tiny_mim.py --workdir runs/mim_tiny
-  python train.py --config configs/xoftr_tiny_roadscene.py --workdir runs/abl_mim \\
-      --config.total_steps=1200 --config.init_from=$PWD/runs/mim_tiny \\
-      "--config.init_dont_load=('params/coarse_matching/.*','params/fine_matching/.*',\\
-'params/mask_token_[cmf]','params/out_proj/.*')"
-  python train.py --config configs/xoftr_tiny_roadscene.py --workdir runs/abl_scratch \\
-      --config.total_steps=1200
+  python train.py --config configs/xoftr_tiny_general.py:mim --workdir runs/general_mim
+  python train.py --config configs/xoftr_tiny_general.py:scratch --workdir runs/general_scratch
 """
 from xoftr_jax.configs import data_presets, training_common, xoftr_tiny, xoftr_tiny_roadscene
 

@@ -178,7 +178,7 @@ def test_unmatched_loss_pushes_only_cells_without_correspondence():
   np.testing.assert_allclose(masked, expected, rtol=1e-5)
 
 
-@pytest.mark.parametrize('variant', ['broad', 'conservative'])
+@pytest.mark.parametrize('variant', ['broad', 'conservative', 'scratch', 'mim'])
 def test_general_config_builds_its_sources(data_dir, variant):
   """configs/xoftr_tiny_general.py: every family, augmentation and negative reaches the examples."""
   if not (data_dir / 'roadscene').exists():
