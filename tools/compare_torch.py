@@ -3,18 +3,22 @@
     python tools/compare_torch.py --official /tmp/xoftr_official \\
         --weights ../shared/fixtures/reference/xoftr_random.ckpt \\
         [--variant float32] [--variant bf16:model.matmul_dtype=bfloat16] \\
-        [--size 512x640] [--pairs 6] [--runs 10] [--warmup 2] [--threads 2]
+        [--size 512x640] [--pairs 6] [--runs 10] [--warmup 2] [--threads 2] \\
+        [--baseline before=/tmp/base] [--batch 4]
 
 `--official` is a checkout of github.com/OnderT/XoFTR (e.g. `git archive` of the
 mirror into /tmp); torch and that code are imported only by this tool's torch
 worker (`--torch-python`: a Python with torch; the JAX workers need only the
 project). Without `--official` only the JAX variants are compared (the first
 one is the reference of the others). A variant is `name[:key=value,...]`,
-config overrides.
+config overrides. `--baseline NAME=DIR` adds the default configuration with the
+model code of another checkout of this project (`git worktree add DIR <commit>`):
+a change timed side by side with the code before it, in the same rounds.
 
 Pairs: METU-VisTIR thermal/visible pairs from `../shared/data` resized to
 `--size` (H x W; the first is the timing pair) and the fixture inputs
-(`infer_*.npz`: small, some of different sizes, one batch of two padded pairs).
+(`infer_*.npz`: small, some of different sizes, one batch of two padded pairs);
+`--batch N` repeats the timing pair over a batch of N (throughput: N / median).
 Every implementation/variant is a persistent subprocess (its peak RSS is its
 own, compilation included): each loads, matches every pair, warms up, then
 the timed calls on the timing pair are INTERLEAVED, one call per worker in
@@ -112,7 +116,23 @@ def _rss_mib() -> float:
   return float('nan')
 
 
+def _import_checkout(repo: pathlib.Path) -> None:
+  """Makes `import xoftr_jax` load `repo`'s package, with `repo/configs` as
+  `xoftr_jax.configs` (the layout an install gives)."""
+  import importlib.util
+  sys.path.insert(0, str(repo))
+  configs = repo / 'configs'
+  if (configs / '__init__.py').is_file() and not (repo / 'xoftr_jax' / 'configs').is_dir():
+    spec = importlib.util.spec_from_file_location('xoftr_jax.configs', configs / '__init__.py',
+                                                  submodule_search_locations=[str(configs)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+
+
 def jax_worker(job: dict) -> dict:
+  if job.get('repo'):   # --baseline: the model code of another checkout
+    _import_checkout(pathlib.Path(job['repo']))
   import jax
   import jax.numpy as jnp
   from xoftr_jax import checkpoint, config_utils, model as model_lib, runtime
@@ -584,12 +604,18 @@ def main(argv=None) -> int:
   parser.add_argument('--fixtures', default=str(SHARED / 'fixtures/reference'))
   parser.add_argument('--data', default=str(SHARED / 'data'))
   parser.add_argument('--runs', type=int, default=10)
+  parser.add_argument('--batch', type=int, default=1,
+                      help='the timing pair repeated over a batch of this size (throughput)')
   parser.add_argument('--warmup', type=int, default=2)
   parser.add_argument('--threads', type=int, default=2, help='torch threads')
   parser.add_argument('--plain-xla', action='store_true',
                       help="JAX without the model's XLA compiler options (runtime.compiler_options)")
   parser.add_argument('--torch-python', default=sys.executable,
                       help='Python with torch for the official worker (default: this one)')
+  parser.add_argument('--baseline', action='append',
+                      help="NAME=DIR: also run the default configuration from another checkout of "
+                      "this project (e.g. `git worktree add /tmp/base HEAD~1`), to time a change side "
+                      "by side; repeatable")
   parser.add_argument('--json', help='write all results here')
   parser.add_argument('--training', action='store_true',
                       help='replay the training and MIM steps of --fixtures (train_step.npz, '
@@ -610,10 +636,20 @@ def main(argv=None) -> int:
   pairs = load_pairs(pathlib.Path(args.fixtures), pathlib.Path(args.data), size, args.pairs)
   if not pairs:
     raise SystemExit('no image pairs found (give --fixtures / --data)')
+  if args.batch > 1:   # throughput: the timing pair repeated over a batch
+    pairs[0] = {'name': f"{pairs[0]['name']} x{args.batch}",
+                **{k: np.repeat(pairs[0][k], args.batch, 0) for k in ('image0', 'image1')}}
   variants = [parse_overrides(v) for v in (args.variant or
                                            ['float32', 'bf16:model.matmul_dtype=bfloat16'])]
   impls = ([('official', 'torch', {})] if args.official else []) + [
       (name, 'jax', ov) for name, ov in variants]
+  repos = {}   # name -> the checkout whose xoftr_jax its worker imports (default: this one)
+  for spec in args.baseline or []:
+    name, _, checkout = spec.partition('=')
+    if not name or not (pathlib.Path(checkout) / 'xoftr_jax' / 'model.py').is_file():
+      raise SystemExit(f'--baseline {spec!r}: expected NAME=DIR, DIR a checkout of this project')
+    impls.insert(1 if args.official else 0, (name, 'jax', {}))
+    repos[name] = str(pathlib.Path(checkout).resolve())
   tmp = pathlib.Path(tempfile.mkdtemp(prefix='compare_torch_'))
   arrays = {f'{n}/{k}': v for n, p in enumerate(pairs) for k, v in p.items() if k != 'name'}
   np.savez(tmp / 'pairs.npz', **arrays)
@@ -622,7 +658,7 @@ def main(argv=None) -> int:
     job = {'pairs_npz': str(tmp / 'pairs.npz'), 'pair_names': [p['name'] for p in pairs],
            'weights': args.weights, 'config': args.config, 'overrides': overrides,
            'official': args.official, 'threads': args.threads, 'warmup': args.warmup,
-           'plain_xla': args.plain_xla}
+           'plain_xla': args.plain_xla, 'repo': repos.get(name)}
     (tmp / f'{name}.job.json').write_text(json.dumps(job))
     python = args.torch_python if kind == 'torch' else sys.executable
     print(f'{name}: loading, matching {len(pairs)} pairs, warming up ...', file=sys.stderr, flush=True)
@@ -651,11 +687,11 @@ def main(argv=None) -> int:
   ref_name = impls[0][0]
   timing_pair = pairs[0]
   h, w = timing_pair['image0'].shape[2:]
-  print(f'\n{len(pairs)} pairs; timing pair {timing_pair["name"]} ({h}x{w} HxW, batch 1), '
+  print(f'\n{len(pairs)} pairs; timing pair {timing_pair["name"]} ({h}x{w} HxW, batch {args.batch}), '
         f'{args.runs} interleaved runs each after {args.warmup} warm-ups')
   print(f"{'impl':>10s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'ratio':>6s} "
         f"{'ratio of min':>12s} {'paired ratio':>12s} {'compile s':>9s} {'peak RSS MiB':>12s} "
-        f"{'RSS loaded':>10s}  device")
+        f"{'RSS loaded':>10s} {'pairs/s':>7s}  device")
   summary = {'pairs': [p['name'] for p in pairs], 'impls': {}}
   ref = times[ref_name]
   for name, _, _ in impls:
@@ -666,7 +702,7 @@ def main(argv=None) -> int:
     compile_s = r['pairs'][0].get('compile_s', float('nan'))
     print(f"{name:>10s} {med:9.3f} {min(t):7.3f} {max(t):7.3f} {med / statistics.median(ref):6.2f} "
           f"{min(t) / min(ref):12.2f} {paired:12.2f} {compile_s:9.2f} {r['peak_rss_mib']:12.0f} "
-          f"{r['rss_loaded_mib']:10.0f}  {r['device']}")
+          f"{r['rss_loaded_mib']:10.0f} {args.batch / med:7.2f}  {r['device']}")
     summary['impls'][name] = {'median_s': med, 'min_s': min(t), 'times': t,
                               'ratio': med / statistics.median(ref), 'paired_ratio': paired,
                               'min_ratio': min(t) / min(ref), 'compile_s': compile_s,
