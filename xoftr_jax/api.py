@@ -1,4 +1,6 @@
-"""Python API: `Matcher.from_checkpoint(path).match(image0, image1)`.
+"""Python API: `Matcher.from_checkpoint(path).match(image0, image1)`, and
+`match_batch(pairs, batch_size)` / `match_iter` for many pairs (stacked by input
+shape, equal to `match` pair by pair; `batch_indexes` concatenates them as kornia does).
 
 `Matcher.from_checkpoint()` without a path loads the weights that ship with the
 package (`xoftr_jax.pretrained`, docs/model_card.md).
