@@ -46,3 +46,12 @@ def test_training_agreement_per_tensor(tool):
   assert rows['train/grad/t.temperature']['passed']             # not created here, zero there
   assert rows['train/loss']['passed'] and rows['train/b_ids']['passed']
   assert not rows['pretrain/grad/a.weight']['passed']           # 1e-3 absolute on O(1) values
+
+
+def test_timing_ratios_of_interleaved_runs(tool):
+  """Ratios of medians, of minima, and the median of per-round ratios (same round, same load)."""
+  ours, ref = [2.0, 4.0, 3.0, 10.0], [1.0, 4.0, 2.0, 2.0]
+  t = tool.timing_ratios(ours, ref)
+  assert (t['median_s'], t['min_s'], t['max_s']) == (3.5, 2.0, 10.0)
+  assert t['ratio'] == pytest.approx(3.5 / 2.0) and t['min_ratio'] == 2.0
+  assert t['paired_ratio'] == pytest.approx(1.75)   # median of 2, 1, 1.5, 5

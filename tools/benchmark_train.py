@@ -1,4 +1,6 @@
-"""Training-step benchmark: compile time, steps/s and peak memory per config.
+"""Training-step benchmark: compile time, step time and peak memory.
+
+Per config (JAX only):
 
     python tools/benchmark_train.py [--configs xoftr_small xoftr_default] [--size 320]
         [--batch 2] [--steps 5] [--objective matching|pretrain]
@@ -6,14 +8,43 @@
 A synthetic batch (textured images, a known homography) feeds the full jitted
 update step of train.py (supervision, model, losses, gradients, AdamW). Each
 config runs in its own subprocess so the peak RSS belongs to it.
+
+Side by side with the official PyTorch training step (`--official`):
+
+    python tools/benchmark_train.py --official /tmp/xoftr_official \
+        --torch-python /tmp/torchvenv/bin/python [--fixtures DIR] \
+        [--objective matching|pretrain] [--runs 10] [--warmup 2] [--threads 2]
+
+The same config, weights and batch for both: a fixture directory's
+`small_config.json`, `xoftr_small_random.ckpt` / `xoftr_small_pretrain_random.ckpt`
+and `train_step.npz` / `pretrain_step.npz` (MegaDepth-style depth supervision,
+batch 2 at 192 x 192 in the shared fixtures). One update step each: the official
+`PL_XoFTR._trainval_inference` (coarse supervision, model, fine supervision,
+loss), `backward`, `clip_grad_norm_(0.5)` and AdamW, as Lightning runs it; ours
+the jitted `training.make_train_step` of train.py (the same, in one program, on
+the CPU's float32 policy). Both workers are pinned to the same `--threads` CPUs
+(`torch.set_num_threads` too) and timed by tools/compare_torch.py's machinery:
+persistent workers, warm-up, then interleaved calls in rotating order so that a
+background load hits both alike. Reported: step times (median, min, max) and
+their ratios, our compile time, peak RSS of the whole process and while the
+timed steps ran, as ratios to the official.
 """
 import argparse
 import json
+import pathlib
 import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import compare_torch  # noqa: E402  (tools/: the official helpers and the timing machinery)
+
+SHARED = compare_torch.SHARED
+FIXTURE_FILES = {'matching': ('train_step.npz', 'xoftr_small_random.ckpt'),
+                 'pretrain': ('pretrain_step.npz', 'xoftr_small_pretrain_random.ckpt')}
 
 
 def synthetic_batch(size: int, batch: int, objective: str, patch: int):
@@ -76,6 +107,138 @@ def measure(args, name: str) -> dict:
           'peak_rss_mib': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+# ----------------------------------------------------------------------------- vs official
+
+def _fixture(job: dict):
+  """(official config dict, weights path, input arrays) of the job's fixture directory."""
+  import numpy as np
+  fixtures = pathlib.Path(job['fixtures'])
+  inputs, weights = FIXTURE_FILES[job['objective']]
+  with np.load(fixtures / inputs) as z:
+    arrays = dict(z)
+  return json.loads((fixtures / 'small_config.json').read_text()), fixtures / weights, arrays
+
+
+def torch_train_worker(job: dict):
+  """The official update step on the fixture batch -> (result, timed step)."""
+  cpus = compare_torch.pin_cpus(job['threads'])
+  import torch
+  torch.set_num_threads(job['threads'])
+  torch.manual_seed(0)
+  config, weights, arrays = _fixture(job)
+  state_dict = compare_torch.official_state_dict(weights)
+  if job['objective'] == 'matching':
+    model, loss_fn, spv_cfg = compare_torch.official_matching_model(
+        job['official'], config, state_dict, torch.float32)
+    inputs = lambda: compare_torch.official_matching_data(arrays, torch.float32)
+    forward = lambda data: compare_torch.official_matching_forward(model, loss_fn, spv_cfg, data)
+  else:
+    model, loss_fn = compare_torch.official_pretrain_model(job['official'], config, state_dict,
+                                                           torch.float32)
+    inputs = lambda: compare_torch._torch_inputs(arrays, compare_torch.PRETRAIN_INPUTS,
+                                                 torch.float32)
+    forward = lambda data: compare_torch.official_pretrain_forward(model, loss_fn, data)
+  # The official build_optimizer (AdamW, ADAMW_DECAY 0.1); Lightning's gradient_clip_val 0.5.
+  opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.1)
+  rss_loaded = compare_torch._status_mib('VmRSS')
+
+  def step():   # one Lightning training step (the forward writes into its batch dict)
+    data = inputs()
+    forward(data)
+    opt.zero_grad(set_to_none=True)
+    data['loss'].backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 0.5)
+    opt.step()
+
+  return {'impl': 'official', 'device': f'CPUs {cpus}, torch {torch.__version__}, '
+          f'{job["threads"]} threads', 'rss_loaded_mib': rss_loaded}, step
+
+
+def jax_train_worker(job: dict):
+  """train.py's jitted update step on the fixture batch -> (result, timed step)."""
+  cpus = compare_torch.pin_cpus(job['threads'])
+  import jax
+  import jax.numpy as jnp
+  from xoftr_jax import checkpoint, config_utils, mim, model as model_lib, objectives, optimizer
+  from xoftr_jax import training
+  from xoftr_jax.configs import training_common
+  official, weights, arrays = _fixture(job)
+  objective = job['objective']
+  config = training_common.add_training_fields(config_utils.from_official(official), objective)
+  config = config_utils.apply_overrides(config, job['overrides'])
+  batch = compare_torch.port_training_batch(arrays, objective)
+  config.batch_size = int(batch['mask0'].shape[0])
+  net, _ = training.build_model(config)
+  shapes = (model_lib if objective == 'matching' else mim).variable_shapes(net)
+  variables = checkpoint.read_weights(weights, shapes)
+  tx, _ = optimizer.build_optimizer(config.optim, config.batch_size, 1000)
+  state = training.TrainState(step=jnp.zeros((), jnp.int32), params=variables['params'],
+                              batch_stats=variables['batch_stats'],
+                              opt_state=tx.init(variables['params']), rng=jax.random.PRNGKey(0))
+  state = jax.device_put(state)
+  batch = objectives.select_arrays(batch, training.batch_keys(config))
+  rss_loaded = compare_torch._status_mib('VmRSS')
+  t0 = time.perf_counter()
+  compiled = jax.jit(training.make_train_step(config, net, tx), donate_argnums=0).lower(
+      state, batch).compile()
+  compile_s = time.perf_counter() - t0
+  held = [state]
+
+  def step():
+    held[0], metrics = compiled(held[0], batch)
+    jax.block_until_ready((held[0], metrics))
+
+  return {'impl': 'jax', 'device': f'CPUs {cpus}, {jax.devices()[0]}, jax {jax.__version__}',
+          'compile_s': compile_s, 'rss_loaded_mib': rss_loaded,
+          'compute_dtype': training.compute_dtype(config)}, step
+
+
+def worker_main(kind: str, job_path: str, out_path: str) -> int:
+  job = json.loads(pathlib.Path(job_path).read_text())
+  result, step = (torch_train_worker if kind == 'torch' else jax_train_worker)(job)
+  return compare_torch.serve(step, result, out_path, job['warmup'])
+
+
+def official_main(args) -> int:
+  """--official: the official training step and ours side by side (module docstring)."""
+  fixtures = pathlib.Path(args.fixtures)
+  missing = [n for n in ('small_config.json', *FIXTURE_FILES[args.objective])
+             if not (fixtures / n).is_file()]
+  if missing:
+    raise SystemExit(f'{fixtures}: no {", ".join(missing)} (give --fixtures)')
+  job = {'fixtures': str(fixtures), 'objective': args.objective, 'official': args.official,
+         'threads': args.threads, 'warmup': args.warmup}
+  variants = [compare_torch.parse_overrides(v) for v in (args.variant or ['jax'])]
+  specs = [('official', args.torch_python, 'torch', job)] + [
+      (name, sys.executable, 'jax', dict(job, overrides=ov)) for name, ov in variants]
+  tmp = pathlib.Path(tempfile.mkdtemp(prefix='benchmark_train_'))
+  workers = compare_torch.start_workers(specs, tmp, __file__)
+  times = compare_torch.interleaved_times(workers, args.runs)
+  results = compare_torch.stop_workers(workers, tmp)
+  ref, ref_result = times['official'], results['official']
+  print(f'\n{args.objective} update step on {fixtures} (small config, batch of the fixture), '
+        f'{args.runs} interleaved runs each after {args.warmup} warm-ups')
+  print(f"{'impl':>10s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'ratio':>6s} "
+        f"{'ratio of min':>12s} {'paired ratio':>12s} {'compile s':>9s} {'peak RSS MiB':>12s} "
+        f"{'ratio':>6s} {'steps peak MiB':>14s} {'ratio':>6s} {'RSS loaded':>10s}  device")
+  summary = {'objective': args.objective, 'fixtures': str(fixtures), 'impls': {}}
+  for name in workers:
+    t, r = compare_torch.timing_ratios(times[name], ref), results[name]
+    peak, steps = r['peak_rss_mib'], r['calls_peak_rss_mib']
+    row = {**t, 'compile_s': r.get('compile_s', float('nan')), 'peak_rss_mib': peak,
+           'peak_rss_ratio': peak / ref_result['peak_rss_mib'], 'steps_peak_rss_mib': steps,
+           'steps_peak_rss_ratio': steps / ref_result['calls_peak_rss_mib'],
+           'rss_loaded_mib': r['rss_loaded_mib'], 'device': r['device']}
+    print(f"{name:>10s} {t['median_s']:9.3f} {t['min_s']:7.3f} {t['max_s']:7.3f} {t['ratio']:6.2f} "
+          f"{t['min_ratio']:12.2f} {t['paired_ratio']:12.2f} {row['compile_s']:9.1f} "
+          f"{peak:12.0f} {row['peak_rss_ratio']:6.2f} {steps:14.0f} "
+          f"{row['steps_peak_rss_ratio']:6.2f} {r['rss_loaded_mib']:10.0f}  {r['device']}")
+    summary['impls'][name] = row
+  if args.json:
+    pathlib.Path(args.json).write_text(json.dumps(summary, indent=1))
+  return 0
+
+
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument('--configs', nargs='+', default=['xoftr_small', 'xoftr_default'])
@@ -83,8 +246,28 @@ def main(argv=None) -> int:
   parser.add_argument('--batch', type=int, default=2)
   parser.add_argument('--steps', type=int, default=5)
   parser.add_argument('--objective', default='matching', choices=('matching', 'pretrain'))
+  parser.add_argument('--official', help='checkout of the official XoFTR repository: time its '
+                      'training step side by side with ours on a fixture batch')
+  parser.add_argument('--torch-python', default=sys.executable,
+                      help='--official: Python with torch for the official worker')
+  parser.add_argument('--fixtures', default=str(SHARED / 'fixtures/reference'),
+                      help='--official: fixture directory (small_config.json, the step inputs '
+                      'and small checkpoints)')
+  parser.add_argument('--variant', action='append',
+                      help="--official: JAX variant 'name[:key=value,...]' (config overrides), "
+                      "repeatable; default one, 'jax'")
+  parser.add_argument('--runs', type=int, default=10, help='--official: timed steps each')
+  parser.add_argument('--warmup', type=int, default=2, help='--official: untimed steps first')
+  parser.add_argument('--threads', type=int, default=2, help='--official: CPUs (and torch '
+                      'threads) of each worker')
+  parser.add_argument('--json', help='--official: write the results here')
   parser.add_argument('--one', help=argparse.SUPPRESS)
+  parser.add_argument('--worker', nargs=3, help=argparse.SUPPRESS)   # internal: kind job out
   args = parser.parse_args(argv)
+  if args.worker:
+    return worker_main(*args.worker)
+  if args.official:
+    return official_main(args)
   if args.one:
     print(json.dumps(measure(args, args.one)))
     return 0

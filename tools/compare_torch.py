@@ -4,7 +4,7 @@
         --weights ../shared/fixtures/reference/xoftr_random.ckpt \\
         [--variant float32] [--variant bf16:model.matmul_dtype=bfloat16] \\
         [--size 512x640] [--pairs 6] [--runs 10] [--warmup 2] [--threads 2] \\
-        [--baseline before=/tmp/base] [--batch 4]
+        [--baseline before=/tmp/base]
 
 `--official` is a checkout of github.com/OnderT/XoFTR (e.g. `git archive` of the
 mirror into /tmp); torch and that code are imported only by this tool's torch
@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import resource
 import statistics
@@ -108,14 +109,6 @@ def parse_overrides(spec: str) -> tuple[str, dict]:
 
 # ----------------------------------------------------------------------------- workers
 
-def _rss_mib() -> float:
-  with open('/proc/self/status') as f:
-    for line in f:
-      if line.startswith('VmRSS:'):
-        return int(line.split()[1]) / 1024
-  return float('nan')
-
-
 def _import_checkout(repo: pathlib.Path) -> None:
   """Makes `import xoftr_jax` load `repo`'s package, with `repo/configs` as
   `xoftr_jax.configs` (the layout an install gives)."""
@@ -140,7 +133,7 @@ def jax_worker(job: dict) -> dict:
   config = config_utils.apply_overrides(config_utils.load_config(job['config']), job['overrides'])
   net = model_lib.build(config)
   variables = checkpoint.read_weights(job['weights'], model_lib.variable_shapes(net))
-  rss_loaded = _rss_mib()
+  rss_loaded = _status_mib('VmRSS')
   fwd = jax.jit(lambda v, a, b, m0, m1: net.apply(v, a, b, m0, m1),
                 compiler_options={} if job['plain_xla'] else runtime.compiler_options())
   compiled = {}
@@ -191,7 +184,7 @@ def torch_worker(job: dict) -> dict:
   model = XoFTR(config).eval()
   state = torch.load(job['weights'], map_location='cpu')['state_dict']
   model.load_state_dict(state)
-  rss_loaded = _rss_mib()
+  rss_loaded = _status_mib('VmRSS')
   thr = config['fine']['thr']
 
   results, timed = [], None
@@ -244,19 +237,115 @@ def worker_main(kind: str, job_path: str, out_path: str) -> int:
       pairs.append(pair)
   job['pairs'] = pairs
   result, timed = (torch_worker if kind == 'torch' else jax_worker)(job)
-  for _ in range(job['warmup']):
+  return serve(timed, result, out_path, job['warmup'])   # timed calls of the first pair
+
+
+# ----------------------------------------------------------------------------- interleaved timing
+#
+# Every implementation is a persistent worker subprocess (`--worker KIND JOB OUT` of the
+# calling tool): it sets itself up, warms up, says 'ready', then makes one timed call per
+# 'run' line. The driver starts the workers one after the other (no overlapping compiles)
+# and sends 'run' to each in rotating order, so that load changes on a shared machine hit
+# all of them alike (tools/benchmark_train.py uses the same machinery).
+
+def _status_mib(field: str) -> float:
+  with open('/proc/self/status') as f:
+    for line in f:
+      if line.startswith(field + ':'):
+        return int(line.split()[1]) / 1024
+  return float('nan')
+
+
+def _reset_peak_rss() -> bool:
+  """VmHWM back to the current RSS (Linux >= 4.0); False where that is not allowed."""
+  try:
+    with open('/proc/self/clear_refs', 'w') as f:
+      f.write('5')
+    return True
+  except OSError:
+    return False
+
+
+def pin_cpus(threads: int) -> list[int]:
+  """Keeps this process (and the thread pools it starts later) on `threads` CPUs, the
+  same ones for every worker; call it before importing torch or jax."""
+  cpus = sorted(os.sched_getaffinity(0))[:threads]
+  os.sched_setaffinity(0, cpus)
+  return cpus
+
+
+def serve(timed, result: dict, out_path: str, warmup: int) -> int:
+  """The worker's side: `warmup` calls, 'ready', then one timed call per 'run' line on
+  stdin (its seconds printed) until any other line. `result` is written to `out_path` as
+  JSON with `peak_rss_mib` (the whole process: set-up, compilation, every call) and
+  `calls_peak_rss_mib` (the peak while the timed calls ran; NaN where the kernel refuses
+  to reset the high-water mark)."""
+  for _ in range(warmup):
     timed()
+  peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, _status_mib('VmHWM'))
+  exact = _reset_peak_rss()
   print('ready', flush=True)
-  # Serve timed calls of the first pair, one per 'run' line, until 'quit'.
   for line in sys.stdin:
     if line.strip() != 'run':
       break
     t0 = time.perf_counter()
     timed()
     print(time.perf_counter() - t0, flush=True)
-  result['peak_rss_mib'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+  result['peak_rss_mib'] = max(peak, _status_mib('VmHWM'))
+  result['calls_peak_rss_mib'] = _status_mib('VmHWM') if exact else float('nan')
   pathlib.Path(out_path).write_text(json.dumps(result))
   return 0
+
+
+def start_workers(specs, tmp: pathlib.Path, script: str) -> dict:
+  """`specs`: [(name, python, kind, job dict)] -> {name: worker process}, each ready.
+  Started one after the other; worker `name` writes its result to `tmp/name.out.json`."""
+  workers = {}
+  for name, python, kind, job in specs:
+    (tmp / f'{name}.job.json').write_text(json.dumps(job))
+    print(f'{name}: setting up and warming up ...', file=sys.stderr, flush=True)
+    proc = subprocess.Popen([python, script, '--worker', kind, str(tmp / f'{name}.job.json'),
+                             str(tmp / f'{name}.out.json')], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+    if proc.stdout.readline().strip() != 'ready':
+      raise SystemExit(f'the {name} worker failed (see its messages above)')
+    workers[name] = proc
+  return workers
+
+
+def interleaved_times(workers: dict, runs: int, pause_s: float = 0.3) -> dict:
+  """`runs` timed calls of every worker, one call per worker per round in rotating
+  order -> {name: [seconds]}."""
+  import tqdm   # pylint: disable=import-outside-toplevel (the torch worker does without it)
+  times = {name: [] for name in workers}
+  names = list(workers)
+  for n in tqdm.trange(runs, desc='interleaved timed runs', file=sys.stderr):
+    for name in names[n % len(names):] + names[:n % len(names)]:   # rotating order
+      time.sleep(pause_s)   # let the previous worker's spinning threads settle
+      workers[name].stdin.write('run\n')
+      workers[name].stdin.flush()
+      times[name].append(float(workers[name].stdout.readline()))
+  return times
+
+
+def stop_workers(workers: dict, tmp: pathlib.Path) -> dict:
+  """Ends every worker -> {name: its result}."""
+  results = {}
+  for name, proc in workers.items():
+    proc.stdin.write('quit\n')
+    proc.stdin.close()
+    if proc.wait():
+      raise SystemExit(f'the {name} worker exited with status {proc.returncode}')
+    results[name] = json.loads((tmp / f'{name}.out.json').read_text())
+  return results
+
+
+def timing_ratios(t: list, ref: list) -> dict:
+  """Median, min, max of `t` and its ratios to `ref`: of medians, of minima (the least
+  disturbed runs) and the median of per-round ratios (same round, same load)."""
+  return {'median_s': statistics.median(t), 'min_s': min(t), 'max_s': max(t), 'times': t,
+          'ratio': statistics.median(t) / statistics.median(ref), 'min_ratio': min(t) / min(ref),
+          'paired_ratio': statistics.median(a / b for a, b in zip(t, ref))}
 
 
 # ----------------------------------------------------------------------------- agreement
@@ -329,6 +418,36 @@ def _supervision_config(config: dict) -> dict:
   return {'XOFTR': {'RESOLUTION': list(x['resolution']), 'FINE_WINDOW_SIZE': x['fine_window_size']}}
 
 
+def official_matching_model(official: str, config: dict, state_dict: dict, dtype):
+  """The official XoFTR in train mode with `state_dict` in `dtype`, its loss and the
+  supervision's config node. config: the lower-cased full config (`small_config.json`)."""
+  _official_import(official)
+  from src.losses.xoftr_loss import XoFTRLoss           # the official code
+  from src.xoftr import XoFTR
+  model = XoFTR(config['xoftr'])
+  model.load_state_dict(dict(state_dict))
+  model.to(dtype).train()
+  return model, XoFTRLoss(config), _supervision_config(config)
+
+
+def official_matching_data(arrays: dict, dtype) -> dict:
+  """Fixture-format inputs (NCHW images, coarse masks, depth, intrinsics, poses,
+  scales) as the official batch dict."""
+  data = _torch_inputs(arrays, MATCHING_INPUTS, dtype)
+  data.update(dataset_name=['MegaDepth'], pair_names=[('a', 'b')] * data['image0'].shape[0])
+  return data
+
+
+def official_matching_forward(model, loss_fn, spv_cfg, data: dict) -> None:
+  """`PL_XoFTR._trainval_inference` on `data` (in place): coarse supervision, the
+  model, fine supervision, the loss (`data['loss']`)."""
+  from src.xoftr.utils.supervision import compute_supervision_coarse, compute_supervision_fine
+  compute_supervision_coarse(data, spv_cfg)
+  model(data)
+  compute_supervision_fine(data, spv_cfg)
+  loss_fn(data)
+
+
 def official_matching_step(official: str, config: dict, state_dict: dict, arrays: dict, dtype,
                            draws=None):
   """One official training step: `PL_XoFTR._trainval_inference`, then `loss.backward()`.
@@ -341,18 +460,8 @@ def official_matching_step(official: str, config: dict, state_dict: dict, arrays
   Returns (data dict after the step, {parameter name: grad as numpy}, [(high, draw)]).
   """
   import torch
-  _official_import(official)
-  from src.losses.xoftr_loss import XoFTRLoss           # the official code
-  from src.xoftr import XoFTR
-  from src.xoftr.utils.supervision import compute_supervision_coarse, compute_supervision_fine
-  model = XoFTR(config['xoftr'])
-  model.load_state_dict(dict(state_dict))
-  model.to(dtype).train()
-  loss_fn = XoFTRLoss(config)
-  data = _torch_inputs(arrays, MATCHING_INPUTS, dtype)
-  data.update(dataset_name=['MegaDepth'], pair_names=[('a', 'b')] * data['image0'].shape[0])
-  spv_cfg = _supervision_config(config)
-  compute_supervision_coarse(data, spv_cfg)
+  model, loss_fn, spv_cfg = official_matching_model(official, config, state_dict, dtype)
+  data = official_matching_data(arrays, dtype)
   recorded, queue, randint = [], list(draws or []), torch.randint
 
   def replay(high, size, **kwargs):
@@ -366,13 +475,11 @@ def official_matching_step(official: str, config: dict, state_dict: dict, arrays
     recorded.append((int(high), out.clone().numpy()))
     return out
 
-  torch.randint = replay
+  torch.randint = replay   # called by the coarse sampling only
   try:
-    model(data)
+    official_matching_forward(model, loss_fn, spv_cfg, data)
   finally:
     torch.randint = randint
-  compute_supervision_fine(data, spv_cfg)
-  loss_fn(data)
   data['loss'].backward()
   grads = {n: (p.grad if p.grad is not None else torch.zeros_like(p)).detach().numpy()
            for n, p in model.named_parameters()}
@@ -395,21 +502,32 @@ def _official_sym_epi_dist(loss_fn, data):
         data['mkpts0_f_train'], data['mkpts1_f_train'], e[b], data['K0'][b], data['K1'][b]).numpy()
 
 
-def official_pretrain_step(official: str, config: dict, state_dict: dict, arrays: dict, dtype):
-  """One official MIM step (`PL_XoFTR_Pretrain._trainval_inference` with the MAE masks
-  given), then `loss.backward()`. Returns (data dict, {parameter name: grad})."""
-  import torch
+def official_pretrain_model(official: str, config: dict, state_dict: dict, dtype):
+  """The official XoFTR_Pretrain in train mode with `state_dict` in `dtype`, and its loss."""
   _official_import(official)
   from src.losses.xoftr_loss_pretrain import XoFTRLossPretrain   # the official code
-  from src.utils.pretrain_utils import get_target
   from src.xoftr import XoFTR_Pretrain
   model = XoFTR_Pretrain(config['xoftr'])
   model.load_state_dict(dict(state_dict))
   model.to(dtype).train()
-  data = _torch_inputs(arrays, PRETRAIN_INPUTS, dtype)
+  return model, XoFTRLossPretrain(config)
+
+
+def official_pretrain_forward(model, loss_fn, data: dict) -> None:
+  """`PL_XoFTR_Pretrain._trainval_inference` with the MAE masks given (in place)."""
+  from src.utils.pretrain_utils import get_target
   model(data)
   get_target(data)
-  XoFTRLossPretrain(config)(data)
+  loss_fn(data)
+
+
+def official_pretrain_step(official: str, config: dict, state_dict: dict, arrays: dict, dtype):
+  """One official MIM step (`PL_XoFTR_Pretrain._trainval_inference` with the MAE masks
+  given), then `loss.backward()`. Returns (data dict, {parameter name: grad})."""
+  import torch
+  model, loss_fn = official_pretrain_model(official, config, state_dict, dtype)
+  data = _torch_inputs(arrays, PRETRAIN_INPUTS, dtype)
+  official_pretrain_forward(model, loss_fn, data)
   data['loss'].backward()
   grads = {n: (p.grad if p.grad is not None else torch.zeros_like(p)).detach().numpy()
            for n, p in model.named_parameters()}
@@ -430,6 +548,25 @@ def _recorded_draws(z) -> list:
   return list(zip(highs[-len(draws):], draws))
 
 
+def official_state_dict(path) -> dict:
+  """A fixture checkpoint's state dict (torch tensors), the `matcher.` prefix stripped."""
+  import torch
+  return {k[len('matcher.'):] if k.startswith('matcher.') else k: v
+          for k, v in torch.load(path, map_location='cpu')['state_dict'].items()}
+
+
+def port_training_batch(arrays: dict, objective: str) -> dict:
+  """A fixture's inputs (`train_step.npz` / `pretrain_step.npz`) as the port's batch
+  (images `[B, H, W]`, numpy)."""
+  from xoftr_jax import objectives
+  if objective == 'matching':
+    batch = {k: arrays[k] for k in objectives.MATCHING_KEYS if k in arrays}
+    batch.update(image0=arrays['image0'][:, 0], image1=arrays['image1'][:, 0])
+    return batch
+  return {'image0_norm': arrays['image0_norm'][:, 0], 'image1_norm': arrays['image1_norm'][:, 0],
+          **{k: arrays[k] for k in ('mae_mask0', 'mae_mask1', 'mask0', 'mask1')}}
+
+
 def training_torch_worker(job: dict, out_path: str) -> int:
   """The official float64 replay of a fixture directory's two steps -> one .npz."""
   import torch
@@ -438,8 +575,7 @@ def training_torch_worker(job: dict, out_path: str) -> int:
   config = json.loads((fixtures / 'small_config.json').read_text())
   dtype = getattr(torch, job['dtype'])
   out = {}
-  load = lambda name: {k[len('matcher.'):] if k.startswith('matcher.') else k: v for k, v in
-                       torch.load(fixtures / name, map_location='cpu')['state_dict'].items()}
+  load = lambda name: official_state_dict(fixtures / name)
   if (fixtures / 'train_step.npz').is_file():
     with np.load(fixtures / 'train_step.npz') as z:
       arrays = dict(z)
@@ -485,9 +621,8 @@ def port_training_steps(fixtures: pathlib.Path, float64: bool = True) -> dict:
     net = model_lib.build(config)
     variables = cast(checkpoint.read_weights(fixtures / 'xoftr_small_random.ckpt',
                                              model_lib.variable_shapes(net)))
-    batch = {k: arrays[k] for k in objectives.MATCHING_KEYS if k in arrays}
-    batch.update(image0=arrays['image0'][:, 0], image1=arrays['image1'][:, 0])
-    batch = cast(objectives.select_arrays(batch, objectives.MATCHING_KEYS))
+    batch = cast(objectives.select_arrays(port_training_batch(arrays, 'matching'),
+                                          objectives.MATCHING_KEYS))
     injected = {k: jnp.asarray(arrays[k]) for k in objectives.INJECTABLE}
     grad_fn = jax.jit(jax.value_and_grad(
         lambda p, s, b: objectives.matching_loss(p, s, b, None, net, config, injected),
@@ -506,9 +641,8 @@ def port_training_steps(fixtures: pathlib.Path, float64: bool = True) -> dict:
       arrays = dict(z)
     net = mim.build(config)
     variables = cast(mim.read_weights(fixtures / 'xoftr_small_pretrain_random.ckpt', net))
-    batch = {'image0_norm': arrays['image0_norm'][:, 0], 'image1_norm': arrays['image1_norm'][:, 0],
-             **{k: arrays[k] for k in ('mae_mask0', 'mae_mask1', 'mask0', 'mask1')}}
-    batch = cast(objectives.select_arrays(batch, objectives.PRETRAIN_KEYS))
+    batch = cast(objectives.select_arrays(port_training_batch(arrays, 'pretrain'),
+                                          objectives.PRETRAIN_KEYS))
     grad_fn = jax.jit(jax.value_and_grad(
         lambda p, s, b: objectives.pretrain_loss(p, s, b, net, config), has_aux=True))
     (_, (terms, _, aux)), grads = grad_fn(variables['params'], variables['batch_stats'], batch)
@@ -631,7 +765,6 @@ def main(argv=None) -> int:
   if args.training:
     return training_main(args)
 
-  import tqdm   # pylint: disable=import-outside-toplevel (the torch worker does without it)
   size = tuple(map(int, args.size.split('x')))
   pairs = load_pairs(pathlib.Path(args.fixtures), pathlib.Path(args.data), size, args.pairs)
   if not pairs:
@@ -653,36 +786,15 @@ def main(argv=None) -> int:
   tmp = pathlib.Path(tempfile.mkdtemp(prefix='compare_torch_'))
   arrays = {f'{n}/{k}': v for n, p in enumerate(pairs) for k, v in p.items() if k != 'name'}
   np.savez(tmp / 'pairs.npz', **arrays)
-  workers = {}
-  for name, kind, overrides in impls:   # started one after the other: no overlapping compiles
-    job = {'pairs_npz': str(tmp / 'pairs.npz'), 'pair_names': [p['name'] for p in pairs],
-           'weights': args.weights, 'config': args.config, 'overrides': overrides,
-           'official': args.official, 'threads': args.threads, 'warmup': args.warmup,
-           'plain_xla': args.plain_xla, 'repo': repos.get(name)}
-    (tmp / f'{name}.job.json').write_text(json.dumps(job))
-    python = args.torch_python if kind == 'torch' else sys.executable
-    print(f'{name}: loading, matching {len(pairs)} pairs, warming up ...', file=sys.stderr, flush=True)
-    proc = subprocess.Popen([python, __file__, '--worker', kind, str(tmp / f'{name}.job.json'),
-                             str(tmp / f'{name}.out.json')], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True)
-    if proc.stdout.readline().strip() != 'ready':
-      raise SystemExit(f'the {name} worker failed (see its messages above)')
-    workers[name] = proc
-  times = {name: [] for name in workers}
-  names = list(workers)
-  for n in tqdm.trange(args.runs, desc='interleaved timed runs', file=sys.stderr):
-    for name in names[n % len(names):] + names[:n % len(names)]:   # rotating order
-      time.sleep(0.3)   # let the previous worker's spinning threads settle
-      workers[name].stdin.write('run\n')
-      workers[name].stdin.flush()
-      times[name].append(float(workers[name].stdout.readline()))
-  results = {}
-  for name, proc in workers.items():
-    proc.stdin.write('quit\n')
-    proc.stdin.close()
-    if proc.wait():
-      raise SystemExit(f'the {name} worker exited with status {proc.returncode}')
-    results[name] = json.loads((tmp / f'{name}.out.json').read_text())
+  specs = [(name, args.torch_python if kind == 'torch' else sys.executable, kind,
+            {'pairs_npz': str(tmp / 'pairs.npz'), 'pair_names': [p['name'] for p in pairs],
+             'weights': args.weights, 'config': args.config, 'overrides': overrides,
+             'official': args.official, 'threads': args.threads, 'warmup': args.warmup,
+             'plain_xla': args.plain_xla, 'repo': repos.get(name)})
+           for name, kind, overrides in impls]
+  workers = start_workers(specs, tmp, __file__)
+  times = interleaved_times(workers, args.runs)
+  results = stop_workers(workers, tmp)
 
   ref_name = impls[0][0]
   timing_pair = pairs[0]
@@ -693,20 +805,16 @@ def main(argv=None) -> int:
         f"{'ratio of min':>12s} {'paired ratio':>12s} {'compile s':>9s} {'peak RSS MiB':>12s} "
         f"{'RSS loaded':>10s} {'pairs/s':>7s}  device")
   summary = {'pairs': [p['name'] for p in pairs], 'impls': {}}
-  ref = times[ref_name]
   for name, _, _ in impls:
-    t = times[name]
-    med = statistics.median(t)
-    paired = statistics.median(a / b for a, b in zip(t, ref))   # same round, same load
+    t = timing_ratios(times[name], times[ref_name])
     r = results[name]
     compile_s = r['pairs'][0].get('compile_s', float('nan'))
-    print(f"{name:>10s} {med:9.3f} {min(t):7.3f} {max(t):7.3f} {med / statistics.median(ref):6.2f} "
-          f"{min(t) / min(ref):12.2f} {paired:12.2f} {compile_s:9.2f} {r['peak_rss_mib']:12.0f} "
-          f"{r['rss_loaded_mib']:10.0f} {args.batch / med:7.2f}  {r['device']}")
-    summary['impls'][name] = {'median_s': med, 'min_s': min(t), 'times': t,
-                              'ratio': med / statistics.median(ref), 'paired_ratio': paired,
-                              'min_ratio': min(t) / min(ref), 'compile_s': compile_s,
-                              'peak_rss_mib': r['peak_rss_mib'], 'device': r['device']}
+    print(f"{name:>10s} {t['median_s']:9.3f} {t['min_s']:7.3f} {t['max_s']:7.3f} {t['ratio']:6.2f} "
+          f"{t['min_ratio']:12.2f} {t['paired_ratio']:12.2f} {compile_s:9.2f} "
+          f"{r['peak_rss_mib']:12.0f} {r['rss_loaded_mib']:10.0f} {args.batch / t['median_s']:7.2f}  "
+          f"{r['device']}")
+    summary['impls'][name] = {**t, 'compile_s': compile_s, 'peak_rss_mib': r['peak_rss_mib'],
+                              'device': r['device']}
     if 'num_overflow' in r['pairs'][0]:
       summary['impls'][name]['num_overflow'] = [sum(p['num_overflow']) for p in r['pairs']]
   print(f'\nagreement with {ref_name} (all {len(pairs)} pairs):')
