@@ -89,15 +89,8 @@ def fixture_setup(fixtures_dir):
   return base, variables, inputs
 
 
-def _run(base, variables, inputs, k, **model_overrides):
-  cfg = base.copy_and_resolve_references()
-  for key, value in model_overrides.items():
-    node = cfg.model
-    *path, leaf = key.split('.')
-    for p in path:
-      node = node[p]
-    node[leaf] = value
-  net = model_lib.build(cfg)
+def _run(base, variables, inputs, k, overrides):
+  net = model_lib.build(config_utils.apply_overrides(base, overrides))
   fwd = jax.jit(lambda v, a, b, m0, m1: net.apply(v, a, b, m0, m1, max_matches=k))
   return [jax.tree.map(np.asarray, fwd(variables, *x[1:])) for x in inputs]
 
@@ -106,8 +99,8 @@ def _run(base, variables, inputs, k, **model_overrides):
 def plain_and_fast(fixture_setup):
   base, variables, inputs = fixture_setup
   # 450 slots, chunks of 96: the last chunk overlaps the one before it.
-  plain = _run(base, variables, inputs, 450, fine_chunk=0, **{'match_coarse.row_chunk': 0})
-  fast = _run(base, variables, inputs, 450, fine_chunk=96, **{'match_coarse.row_chunk': 100})
+  plain = _run(base, variables, inputs, 450, {'model.fine_chunk': 0, 'model.match_coarse.row_chunk': 0})
+  fast = _run(base, variables, inputs, 450, {'model.fine_chunk': 96, 'model.match_coarse.row_chunk': 100})
   return [x[0] for x in inputs], plain, fast
 
 
@@ -151,7 +144,7 @@ def test_bfloat16_matmuls_agree_with_float32(fixture_setup, plain_and_fast):
   """bf16 operands move a few decisions near the thresholds; most matches stay identical."""
   base, variables, inputs = fixture_setup
   names, plain, _ = plain_and_fast
-  bf16 = _run(base, variables, inputs, 450, matmul_dtype='bfloat16')
+  bf16 = _run(base, variables, inputs, 450, {'model.matmul_dtype': 'bfloat16'})
   common = total = 0
   kpt_diffs = []
   for p, q in zip(plain, bf16):
@@ -167,21 +160,22 @@ def test_bfloat16_matmuls_agree_with_float32(fixture_setup, plain_and_fast):
 
 
 @pytest.fixture(scope='module')
-def padded_and_unpadded(fixture_setup):
-  """The same-size and different-size fixture pairs, as given and zero-padded to a common bucket."""
+def padded_and_unpadded(fixture_setup, plain_and_fast):
+  """The same-size and different-size fixture pairs, as given (the plain results, which the
+  fast paths are checked to reproduce) and zero-padded to one common bucket (one compile)."""
   base, variables, inputs = fixture_setup
+  _, plain, _ = plain_and_fast
   net = model_lib.build(base)
   fwd = jax.jit(lambda v, a, b, n0, n1: net.apply(v, a, b, size0=n0, size1=n1, max_matches=450))
+  pairs = [(x, p) for x, p in zip(inputs, plain) if x[3] is None]
+  images = [im for x, _ in pairs for im in x[1:3]]
+  h = max(im.shape[1] for im in images) + 64    # ragged padding, both sides of every pair
+  w = max(im.shape[2] for im in images) + 128
+  pad = lambda x: jnp.pad(x, ((0, 0), (0, h - x.shape[1]), (0, w - x.shape[2]), (0, 0)))
   results = []
-  for name, a, b, m0, _ in inputs:
-    if m0 is not None:
-      continue
-    plain = jax.tree.map(np.asarray, fwd(variables, a, b, None, None))
-    h, w = (max(a.shape[1], b.shape[1]) + 64, max(a.shape[2], b.shape[2]) + 128)   # ragged padding
-    pad = lambda x: jnp.pad(x, ((0, 0), (0, h - x.shape[1]), (0, w - x.shape[2]), (0, 0)))
+  for (name, a, b, _, _), unpadded in pairs:
     sizes = [jnp.asarray([x.shape[1:3]], jnp.int32) for x in (a, b)]
-    padded = jax.tree.map(np.asarray, fwd(variables, pad(a), pad(b), *sizes))
-    results.append((name, plain, padded))
+    results.append((name, unpadded, jax.tree.map(np.asarray, fwd(variables, pad(a), pad(b), *sizes))))
   return results
 
 
@@ -222,12 +216,12 @@ def test_matcher_buckets_a_stream_of_sizes(fixtures_dir):
   variables = checkpoint.read_weights(fixtures_dir / 'xoftr_random.ckpt',
                                       model_lib.variable_shapes(model_lib.build(config)))
   bucketed = api.Matcher(variables, config)
-  crops = [(256, 320), (248, 312), (240, 320), (256, 296)]
+  crops = [(128, 192), (120, 184), (112, 192), (128, 168)]   # one 64-px bucket: 128 x 192
   results = [bucketed.match(gray0[:h, :w], gray1[:h, :w]) for h, w in crops]
   assert bucketed.bucket == config.preprocess.bucket > 0
   assert len(bucketed.compiled_shapes) == 1, bucketed.compiled_shapes
   config.preprocess.bucket = 0
-  plain = api.Matcher(variables, config).match(gray0[:248, :312], gray1[:248, :312])
+  plain = api.Matcher(variables, config).match(gray0[:120, :184], gray1[:120, :184])
   assert len(plain['confidence']) > 10
   np.testing.assert_allclose(results[1]['keypoints0'], plain['keypoints0'], atol=1e-3)
   np.testing.assert_allclose(results[1]['keypoints1'], plain['keypoints1'], atol=1e-3)
