@@ -132,13 +132,19 @@ def _is_index(x) -> bool:
 # --------------------------------------------------------------------------- zip archives
 
 
-def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfile.ZipFile:
-  """The archive at `path`, its size and directory checked before zipfile parses it."""
+def _file_size(path: pathlib.Path, limit: int, what: str) -> int:
+  """The size of the regular file at `path`, refused over `limit` bytes."""
   if not path.is_file():
     raise CheckpointError(f'{what} {path} does not exist or is not a file')
   size = path.stat().st_size
   if size > limit:
     raise CheckpointError(f'{path}: {size:,} bytes, over the {limit:,}-byte limit (max_bytes)')
+  return size
+
+
+def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfile.ZipFile:
+  """The archive at `path`, its size and directory checked before zipfile parses it."""
+  size = _file_size(path, limit, what)
   try:
     with open(path, 'rb') as f:
       # The end record zipfile itself reads: number of members and directory size.
@@ -628,11 +634,7 @@ def read_safetensors(path, max_bytes: int | None = None) -> dict[str, np.ndarray
   `_MAX_JSON_HEADER` bytes, and every span is checked before any data is read.
   """
   path, limit = pathlib.Path(path), _limit(max_bytes)
-  if not path.is_file():
-    raise CheckpointError(f'checkpoint {path} does not exist or is not a file')
-  size = path.stat().st_size
-  if size > limit:
-    raise CheckpointError(f'{path}: {size:,} bytes, over the {limit:,}-byte limit (max_bytes)')
+  size = _file_size(path, limit, 'checkpoint')
   try:
     with open(path, 'rb') as f:
       head = f.read(8)
