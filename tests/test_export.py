@@ -1,5 +1,4 @@
 """`xoftr_jax.export`: the serialized matcher round-trips, also without the model code."""
-import json
 import subprocess
 import sys
 import textwrap
@@ -15,10 +14,12 @@ SHAPE = (128, 160)   # a crop of the same-size fixture pair
 
 @pytest.fixture(scope='module')
 def setup(fixtures_dir, tmp_path_factory):
-  config = config_utils.from_official(json.loads((fixtures_dir / 'default_config.json').read_text()))
+  # The small config: exporting does not depend on the model's size, and it compiles faster.
+  config = config_utils.load_config('xoftr_small')
   config.model.match_coarse.max_matches = 256
   net = model_lib.build(config)
-  variables = checkpoint.read_weights(fixtures_dir / 'xoftr_random.ckpt', model_lib.variable_shapes(net))
+  variables = checkpoint.read_weights(fixtures_dir / 'xoftr_small_random.ckpt',
+                                      model_lib.variable_shapes(net))
   with np.load(fixtures_dir / 'infer_same_size.npz') as z:
     crop = lambda a: np.ascontiguousarray(a[:, :, 64:64 + SHAPE[0], 80:80 + SHAPE[1]].transpose(0, 2, 3, 1))
     image0, image1 = crop(z['image0']), crop(z['image1'])
