@@ -1,11 +1,11 @@
 """Python API and CLI: pre-processing, coordinates, bad input, and the CLI against the fixture."""
 import cv2
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from xoftr_jax import api, cli, config_utils, model as model_lib
+from xoftr_testing import weights
 
 
 @pytest.fixture(scope='module')
@@ -14,8 +14,7 @@ def small_matcher():
   config = config_utils.load_config('xoftr_small')
   config.preprocess.resize = 96
   config.model.match_coarse.max_matches = 64
-  variables = model_lib.init_variables(model_lib.build(config), jax.random.PRNGKey(0))
-  return api.Matcher(variables, config)
+  return api.Matcher(weights.random_variables(model_lib.build(config)), config)
 
 
 def textured(h, w, seed=0):
