@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from xoftr_jax import api, config_utils, model as model_lib
+from xoftr_testing import weights
 
 
 @pytest.fixture(scope='module')
@@ -17,8 +18,7 @@ def matcher():
   config.model.match_coarse.max_matches = 32
   config.model.match_coarse.thr = 0.0
   config.model.fine.thr = 0.0
-  variables = model_lib.init_variables(model_lib.build(config), jax.random.PRNGKey(0))
-  return api.Matcher(variables, config, device='cpu')
+  return api.Matcher(weights.random_variables(model_lib.build(config)), config, device='cpu')
 
 
 def textured(h, w, seed):
