@@ -300,6 +300,59 @@ def test_training_precision_policy(pairs):
   assert metrics['loss'].dtype == np.float32
 
 
+def test_bfloat16_steps_run_and_stay_close_to_float32(pairs):
+  """Three update steps from the shipped weights with bfloat16 operands (the GPU/TPU
+  default) against float32 on the same batches: the losses, the first gradients and the
+  BatchNorm statistics after three steps agree to bfloat16's rounding; the state stays
+  float32. No predicted coarse match passes (match_coarse.thr 1), so the fine windows are
+  the ground-truth ones in both runs and only rounding differs in the coarse and fine
+  losses. The sub-pixel loss is compared where both runs train the same number of terms:
+  the official loss keeps only matches within 1e-4 of their epipolar line, weighted 1e4,
+  so one keypoint moved by rounding across that cut changes it discretely (0 vs 0.51 at
+  step 2 here)."""
+  import jax.numpy as jnp
+  from xoftr_jax import checkpoint, data, model as model_lib, objectives, optimizer, pretrained
+  from xoftr_jax import training
+  config = smoke_config(pairs, **{'model.match_coarse.thr': 1.0})
+  net, _ = training.build_model(config)
+  variables = checkpoint.read_weights(pretrained.path(), model_lib.variable_shapes(net))
+  tx, _ = optimizer.build_optimizer(config.optim, 2, 10)
+  start = training.TrainState(step=jnp.zeros((), jnp.int32), params=variables['params'],
+                              batch_stats=variables['batch_stats'],
+                              opt_state=tx.init(variables['params']), rng=jax.random.PRNGKey(0))
+  loader = iter(data.build_train_loader(config.data.train, 2, process_index=0, process_count=1,
+                                        worker_count=0))
+  batches = [objectives.select_arrays(next(loader), training.batch_keys(config)) for _ in range(3)]
+  runs = {}
+  for dtype in ('float32', 'bfloat16'):
+    config.train_precision.compute_dtype = dtype
+    step = jax.jit(training.make_train_step(config, net, tx, return_grads=True))
+    state, losses, first = start, [], None
+    for batch in batches:
+      state, metrics, grads = step(state, batch)
+      losses.append({k: float(metrics[k]) for k in ('loss', 'loss_c', 'loss_f', 'loss_sub',
+                                                    'num_sub_terms')})
+      first = grads if first is None else first
+    runs[dtype] = losses, jax.device_get(first), jax.device_get(state)
+  (l32, g32, s32), (l16, g16, s16) = runs['float32'], runs['bfloat16']
+  flat = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)]).astype(np.float64)
+  rel = lambda a, b: float(np.linalg.norm(flat(a) - flat(b)) / np.linalg.norm(flat(b)))
+  print(f'bf16 vs fp32: losses {l16} vs {l32}; first gradients {rel(g16, g32):.3g}, '
+        f'BatchNorm statistics after 3 steps {rel(s16.batch_stats, s32.batch_stats):.3g} '
+        '(relative L2)')
+  assert np.isfinite([r['loss'] for r in l16]).all()
+  for key in ('loss_c', 'loss_f'):
+    np.testing.assert_allclose([r[key] for r in l16], [r[key] for r in l32], rtol=0.05, err_msg=key)
+  same_terms = [(a['loss_sub'], b['loss_sub']) for a, b in zip(l16, l32)
+                if a['num_sub_terms'] == b['num_sub_terms']]
+  assert same_terms   # step 1 at least (the same parameters)
+  np.testing.assert_allclose(*zip(*same_terms), rtol=0.05)
+  assert rel(g16, g32) < 0.1
+  assert rel(s16.batch_stats, s32.batch_stats) < 1e-4
+  assert {x.dtype for x in jax.tree.leaves((s16.params, s16.batch_stats, s16.opt_state))
+          if x.dtype.kind == 'f'} == {np.dtype('float32')}
+
+
 def test_evaluation_in_size_buckets_equals_one_pair_at_a_time(tmp_path):
   """Unpadded validation pairs of two sizes (48x64, 64x48), batched 4 at a time in one
   64x64 bucket, give the errors and match counts of one pair at a time at its own size,
