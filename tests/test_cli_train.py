@@ -72,7 +72,12 @@ def test_config_file_variant_and_key_errors_are_one_line(tmp_path):
            (['--config', 'xoftr_tiny_general:bogus'],
             "xoftr_tiny_general.py:bogus: ValueError: unknown variant 'bogus'"),
            (['--config', 'cpu_smoke', '--config.optim.nokey=3'],
-            "--config.optim.nokey: the config has no key 'nokey'")]
+            "--config.optim.nokey: config.optim has no key 'nokey'"),
+           # a top-level key of the same name must not be blamed (it exists)
+           (['--config=cpu_smoke', '--config.batch_size=2', '--config.optim.batch_size=3'],
+            "--config.optim.batch_size: config.optim has no key 'batch_size'"),
+           (['--config', 'xoftr_tiny_general:scratch', '--config.nokey', '1'],
+            "--config.nokey: config has no key 'nokey'")]
   for args, message in cases:
     code, _, err = _run(['train.py', *args, '--workdir', str(tmp_path / 'run')])
     line = _one_line_error(err)

@@ -104,6 +104,9 @@ def test_overrides_out_of_bounds_name_the_key(overrides, message):
     ({'eval.kind': 'pck'}, "'eval.kind'"),
     ({'eval.batch_size': 0}, "'eval.batch_size'"),
     ({'objective': 'mim'}, "'objective' must be 'matching' or 'pretrain'"),
+    ({'optim.name': 'sgd'}, "'optim.name' must be 'adamw'"),
+    ({'train_precision.compute_dtype': 'float16'}, "'train_precision.compute_dtype' must be one"),
+    ({'eval.bucket': 12}, "'eval.bucket' = 12 must be a multiple of the coarse stride"),
 ])
 def test_training_values_out_of_bounds_name_the_key(overrides, message):
   """The recipe fields are bounded too (train.py validates before any work)."""

@@ -387,9 +387,6 @@ def test_evaluation_in_size_buckets_equals_one_pair_at_a_time(tmp_path):
   np.testing.assert_allclose(e_b, e_s, rtol=1e-3)
   assert bucketed.forward._cache_size() == 1 and single.forward._cache_size() == 2
   assert len(pics) == config.eval.num_pictures
-  config.eval.bucket = 12
-  with pytest.raises(ValueError, match='multiple of the coarse stride 8'):
-    training.Evaluator(config, net, config.data.val)
 
 
 EQUIVALENCE = r'''

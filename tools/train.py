@@ -31,7 +31,7 @@ import traceback
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from xoftr_jax import cli
+from xoftr_jax import cli, config_utils
 
 _CONFIG = config_flags.DEFINE_config_file('config', None, 'Run config: a .py file, or the name '
                                           'of a packaged config (xoftr_jax.configs), each with '
@@ -88,13 +88,28 @@ def _parse_flags(argv):
   except flags.Error as e:
     _fail(cli.UsageError(_flag_error(str(e))), '--debug' in argv)
   except (AttributeError, KeyError) as e:  # --config.a.b=v naming a key the config lacks
-    key = str(e).strip('"\'')
-    named = [a.split('=')[0] for a in argv
-             if a.startswith('--config.') and key in a.split('=')[0].split('.')]
-    _fail(cli.UsageError(f'{named[0]}: the config has no key {key!r}') if named else e,
-          '--debug' in argv)
+    _fail(_unknown_override(argv) or e, '--debug' in argv)
   except Exception as e:  # pylint: disable=broad-except  (a broken config file)
     _fail(e, '--debug' in argv)
+
+
+def _unknown_override(argv: list[str]) -> cli.UsageError | None:
+  """The first `--config.a.b=v` whose key the loaded config (`--config`) lacks, if any."""
+  config_value = next((a[len('--config='):] for a in argv if a.startswith('--config=')), None)
+  if config_value is None and '--config' in argv[:-1]:
+    config_value = argv[argv.index('--config') + 1]
+  try:
+    config = config_utils.load_config(resolve_config(config_value))
+  except Exception:  # pylint: disable=broad-except  (reported by absl's own error instead)
+    return None
+  for item in argv:
+    if item.startswith('--config.'):
+      key = item[len('--config.'):].split('=')[0]
+      if not config_utils.has_key(config, key):
+        parent, _, leaf = key.rpartition('.')
+        return cli.UsageError(f'--config.{key}: config{"." * bool(parent)}{parent} has no key '
+                              f'{leaf!r}')
+  return None
 
 
 def _flag_error(message: str) -> str:

@@ -42,10 +42,14 @@ REFUSED = {
 }
 _PRECISIONS = ('default', 'high', 'highest', 'bfloat16', 'tensorfloat32', 'float32')
 _DTYPES = ('float32', 'bfloat16')
+# The training step's operand dtype ('auto': bfloat16 on GPU/TPU, float32 on CPU).
+COMPUTE_DTYPES = ('auto', 'float32', 'bfloat16')
 
 
 def load_config(name_or_path: str = 'xoftr_default') -> ml_collections.ConfigDict:
-  """`get_config()` of `configs/<name>.py` (e.g. 'xoftr_small') or of a config file path."""
+  """`get_config()` of `configs/<name>.py` (e.g. 'xoftr_small') or of a config file path;
+  `NAME:ARG` / `PATH:ARG` calls `get_config(ARG)` (a variant, as absl's config flags do)."""
+  name_or_path, sep, arg = name_or_path.partition(':')
   path = pathlib.Path(name_or_path)
   if path.suffix == '.py':
     if not path.is_file():
@@ -61,7 +65,7 @@ def load_config(name_or_path: str = 'xoftr_default') -> ml_collections.ConfigDic
                        '(xoftr_default, xoftr_small) or a path to a .py config') from e
   if not callable(getattr(module, 'get_config', None)):
     raise ValueError(f'config {name_or_path!r} has no get_config()')
-  return module.get_config()
+  return module.get_config(arg) if sep else module.get_config()
 
 
 # --------------------------------------------------------------------------- typed values
@@ -265,6 +269,8 @@ _RULES.update({
     'batch_size': (_int_in(1, 1 << 16), 'an integer in [1, 65536] (the global batch)'),
     'num_epochs': (_int_in(1, 10**6), 'an integer in [1, 10**6]'),
     'total_steps': (_int_in(0, 10**9), 'an integer in [0, 10**9] (0: num_epochs)'),
+    'optim.name': (_one_of('adamw'), "'adamw' (the official recipe)"),
+    'train_precision.compute_dtype': (_one_of(*COMPUTE_DTYPES), f'one of {COMPUTE_DTYPES}'),
     'optim.canonical_lr': (_real_in(0, 10, open_low=True), 'a number in (0, 10]'),
     'optim.canonical_bs': (_int_in(1, 1 << 16), 'an integer in [1, 65536]'),
     'optim.weight_decay': (_real_in(0, 10), 'a number in [0, 10]'),
@@ -289,6 +295,11 @@ _LOSS_KEYS = ('focal_alpha', 'focal_gamma', 'pos_weight', 'neg_weight', 'coarse_
               'fine_weight', 'sub_weight')
 
 
+def has_key(config, key: str) -> bool:
+  """Whether the dotted `key` ('optim.lr') names an entry of `config`."""
+  return _get(config, key) is not _MISSING
+
+
 def _get(config, key: str):
   node = config
   for name in key.split('.'):
@@ -301,15 +312,22 @@ def _get(config, key: str):
 _MISSING = object()
 
 
+def check_value(key: str, value: Any) -> None:
+  """ValueError naming `key` unless `value` obeys its rule in `_RULES`."""
+  ok, what = _RULES[key]
+  if not ok(value):
+    raise ValueError(f'config key {key!r} must be {what}, got {value!r:.80}')
+
+
 def validate(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """`config` if every inference setting in it is within bounds and consistent; else
   ValueError naming the key (see `_RULES`: thresholds in [0, 1], `max_matches` in
   [1, MAX_MATCHES], `resize` <= MAX_SIDE, chunks >= 0, `df` a multiple of the coarse
   stride, head counts dividing their widths, ...)."""
-  for key, (ok, what) in _RULES.items():
+  for key in _RULES:
     value = _get(config, key)
-    if value is not _MISSING and not ok(value):
-      raise ValueError(f'config key {key!r} must be {what}, got {value!r:.80}')
+    if value is not _MISSING:
+      check_value(key, value)
   for name in _LOSS_KEYS:
     value = _get(config, f'loss.{name}')
     if value is not _MISSING and not _real_in(0, 1e9)(value):
@@ -332,6 +350,8 @@ def validate(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
        'must be a multiple of preprocess.df (or 0: no bucketing)'),
       ('preprocess.resize', 'preprocess.df', lambda r, df: not r or r >= 2 * df,
        'must be 0 (native size) or at least 2 x preprocess.df'),
+      ('eval.bucket', 'model.resolution', lambda b, r: b % r[0] == 0,
+       'must be a multiple of the coarse stride model.resolution[0] (or 0: no buckets)'),
   )
   for key, other, ok, what in consistent:
     a, b = _get(config, key), _get(config, other)

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import ml_collections
 import optax
 
-WARMUP_SCALINGS = ('official', 'none')
+from xoftr_jax import config_utils
 
 
 def true_learning_rate(optim: ml_collections.ConfigDict, global_batch_size: int) -> float:
@@ -36,11 +36,10 @@ def true_learning_rate(optim: ml_collections.ConfigDict, global_batch_size: int)
 def warmup_steps(optim: ml_collections.ConfigDict, global_batch_size: int) -> int:
   """Warm-up length in steps: `optim.warmup_step`, scaled by the batch if 'official'."""
   scaling = optim.get('warmup_scaling', 'none')
-  if scaling == 'none':
-    return int(optim.warmup_step)
+  config_utils.check_value('optim.warmup_scaling', scaling)
   if scaling == 'official':   # train.py: math.floor(WARMUP_STEP / (TRUE_BATCH_SIZE / CANONICAL_BS))
     return math.floor(optim.warmup_step / (global_batch_size / optim.canonical_bs))
-  raise ValueError(f'config.optim.warmup_scaling must be one of {WARMUP_SCALINGS}, got {scaling!r}')
+  return int(optim.warmup_step)
 
 
 def learning_rate_schedule(optim: ml_collections.ConfigDict, true_lr: float,
@@ -67,8 +66,7 @@ def learning_rate_schedule(optim: ml_collections.ConfigDict, true_lr: float,
 def build_optimizer(optim: ml_collections.ConfigDict, global_batch_size: int,
                     steps_per_epoch: int):
   """-> (optax transformation, lr schedule) for `config.optim`."""
-  if optim.name != 'adamw':
-    raise ValueError(f"config.optim.name must be 'adamw' (the official recipe), got {optim.name!r}")
+  config_utils.check_value('optim.name', optim.name)
   schedule = learning_rate_schedule(optim, true_learning_rate(optim, global_batch_size),
                                     steps_per_epoch, warmup_steps(optim, global_batch_size))
   tx = optax.chain(

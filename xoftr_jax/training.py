@@ -61,7 +61,6 @@ from xoftr_jax import model as model_lib
 
 log = logging.getLogger(__name__)
 
-COMPUTE_DTYPES = ('auto', 'float32', 'bfloat16')
 
 
 @flax.struct.dataclass
@@ -78,11 +77,10 @@ class NonFiniteLossError(FloatingPointError):
 
 
 def build_model(config):
+  config_utils.check_value('objective', config.objective)
   if config.objective == 'matching':
     return model_lib.build(config), model_lib.init_variables
-  if config.objective == 'pretrain':
-    return mim.build(config), mim.init_variables
-  raise ValueError(f"config.objective must be 'matching' or 'pretrain', got {config.objective!r}")
+  return mim.build(config), mim.init_variables
 
 
 def loss_fn(config, net):
@@ -107,9 +105,7 @@ def compute_dtype(config, backend: str | None = None) -> str:
   """
   node = config.get('train_precision') or {}
   name = node.get('compute_dtype', 'float32')
-  if name not in COMPUTE_DTYPES:
-    raise ValueError(f'config.train_precision.compute_dtype must be one of {COMPUTE_DTYPES}, '
-                     f'got {name!r}')
+  config_utils.check_value('train_precision.compute_dtype', name)
   if name == 'auto':
     name = 'float32' if (backend or jax.default_backend()) == 'cpu' else 'bfloat16'
   return name
@@ -348,10 +344,7 @@ class Evaluator:
     self.mesh = jax.sharding.Mesh(np.asarray(devices), ('data',))
     wanted = max(1, min(config.eval.batch_size, self.num_local))
     self.batch_size = -(-wanted // len(devices)) * len(devices)
-    self.bucket = config.eval.bucket
-    if self.bucket % config.model.resolution[0]:
-      raise ValueError(f'config.eval.bucket={self.bucket} must be a multiple of the coarse '
-                       f'stride {config.model.resolution[0]} (or 0: no buckets)')
+    self.bucket = config.eval.bucket  # a multiple of the coarse stride (config_utils.validate)
     self.forward = jax.jit(lambda variables, inputs: net.apply(variables, **inputs))
 
   def _pair_error(self, example, k0, k1) -> float:
