@@ -96,7 +96,7 @@ class InferenceRunner:
     """NCHW float32 images (as stored) -> (XoFTROutput, intermediates, K).
 
     `capture`: the names of the top-level intermediates to return (None: all of
-    them; `()`: none, nothing sown). The program returns only those, so one that
+    them; `()`: none). The program returns only those, so one that
     needs no per-window intermediates does not hold them (at 2 x 320x320 they are
     ~0.9 GB of outputs, and the dense fine stage ~2 GB of buffers).
     """
@@ -123,9 +123,7 @@ class InferenceRunner:
       self._program = (None, None)               # free the previous program before compiling
       net = model_lib.build(cfg)
 
-      def apply(v, a, b, m0, m1):
-        if capture == ():
-          return net.apply(v, a, b, m0, m1, max_matches=k), {}
+      def apply(v, a, b, m0, m1):  # what is not returned is dead code to XLA
         out, state = net.apply(v, a, b, m0, m1, max_matches=k, mutable=['intermediates'])
         inter = state['intermediates']
         return out, inter if capture is None else {name: inter[name] for name in capture}
