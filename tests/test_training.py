@@ -307,53 +307,79 @@ def test_training_precision_policy(pairs):
   assert metrics['loss'].dtype == np.float32
 
 
-def test_bfloat16_steps_run_and_stay_close_to_float32(pairs):
-  """Three update steps from the shipped weights with bfloat16 operands (the GPU/TPU
-  default) against float32 on the same batches: the losses, the first gradients and the
-  BatchNorm statistics after three steps agree to bfloat16's rounding; the state stays
-  float32. No predicted coarse match passes (match_coarse.thr 1), so the fine windows are
-  the ground-truth ones in both runs and only rounding differs in the coarse and fine
-  losses. The sub-pixel loss is compared where both runs train the same number of terms:
-  the official loss keeps only matches within 1e-4 of their epipolar line, weighted 1e4,
-  so one keypoint moved by rounding across that cut changes it discretely (0 vs 0.51 at
-  step 2 here)."""
+# The compared update steps (bfloat16 against float32, 4 devices against 1): no predicted
+# coarse match passes (thr 1), so the fine windows are the ground-truth ones in every run;
+# and the sub-pixel loss is computed (a metric) but not trained (weight 0). The official
+# sub-pixel loss keeps only the matches within 1e-4 of their epipolar line, weighted 1e4: one
+# keypoint moved by bfloat16 rounding across that cut changes the term count (3 vs 4 at step
+# 1 at batch 4) and with it nearly the whole gradient (relative L2 0.99), which would test
+# the cut rather than the precision.
+STEP_COMPARED = {'model.match_coarse.thr': 1.0, 'loss.sub_weight': 0.0,
+                 'train_precision.compute_dtype': 'float32'}
+
+
+@pytest.fixture(scope='module')
+def shipped_steps(pairs):
+  """The shipped weights, three batches of 4 and the float32 update step that returns
+  its gradients, jitted once on a 1-device mesh: the bfloat16 test's reference and the
+  1-device side of the 4-device test (one compile for both). See STEP_COMPARED."""
   import jax.numpy as jnp
-  from xoftr_jax import checkpoint, data, model as model_lib, objectives, optimizer, pretrained
-  from xoftr_jax import training
-  config = smoke_config(pairs, **{'model.match_coarse.thr': 1.0})
+  from xoftr_jax import checkpoint, data, distributed, model as model_lib, objectives, optimizer
+  from xoftr_jax import pretrained, training
+  config = smoke_config(pairs, batch_size=4, **STEP_COMPARED)
   net, _ = training.build_model(config)
   variables = checkpoint.read_weights(pretrained.path(), model_lib.variable_shapes(net))
-  tx, _ = optimizer.build_optimizer(config.optim, 2, 10)
+  tx, _ = optimizer.build_optimizer(config.optim, 4, 10)
   start = training.TrainState(step=jnp.zeros((), jnp.int32), params=variables['params'],
                               batch_stats=variables['batch_stats'],
                               opt_state=tx.init(variables['params']), rng=jax.random.PRNGKey(0))
-  loader = iter(data.build_train_loader(config.data.train, 2, process_index=0, process_count=1,
+  loader = iter(data.build_train_loader(config.data.train, 4, process_index=0, process_count=1,
                                         worker_count=0))
   batches = [objectives.select_arrays(next(loader), training.batch_keys(config)) for _ in range(3)]
-  runs = {}
-  for dtype in ('float32', 'bfloat16'):
-    config.train_precision.compute_dtype = dtype
-    step = jax.jit(training.make_train_step(config, net, tx, return_grads=True))
-    state, losses, first = start, [], None
-    for batch in batches:
-      state, metrics, grads = step(state, batch)
+  mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ('data',))
+
+  def jit_step(dtype):
+    cfg = config.copy_and_resolve_references()
+    cfg.train_precision.compute_dtype = dtype
+    rep = distributed.replicated(mesh)
+    return jax.jit(training.make_train_step(cfg, net, tx, return_grads=True),
+                   in_shardings=(rep, distributed.data_sharding(mesh)))
+
+  def run(step, n=3):
+    """`n` steps from the start -> (per-step loss terms, first gradients, state, first
+    update's new state), all on the host."""
+    state, losses, first = jax.device_put(start, distributed.replicated(mesh)), [], None
+    for batch in batches[:n]:
+      state, metrics, grads = step(state, distributed.global_batch(batch, mesh))
       losses.append({k: float(metrics[k]) for k in ('loss', 'loss_c', 'loss_f', 'loss_sub',
                                                     'num_sub_terms')})
-      first = grads if first is None else first
-    runs[dtype] = losses, jax.device_get(first), jax.device_get(state)
-  (l32, g32, s32), (l16, g16, s16) = runs['float32'], runs['bfloat16']
+      first = (grads, state) if first is None else first
+    return losses, jax.device_get(first[0]), jax.device_get(state), jax.device_get(first[1])
+
+  f32 = run(jit_step('float32'))
+  return dict(config=config, start=jax.device_get(start), batches=batches, f32=f32,
+              jit_step=jit_step, run=run)
+
+
+def _relative_l2(a, b) -> float:
   flat = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)]).astype(np.float64)
-  rel = lambda a, b: float(np.linalg.norm(flat(a) - flat(b)) / np.linalg.norm(flat(b)))
+  return float(np.linalg.norm(flat(a) - flat(b)) / np.linalg.norm(flat(b)))
+
+
+def test_bfloat16_steps_run_and_stay_close_to_float32(shipped_steps):
+  """Three update steps from the shipped weights with bfloat16 operands (the GPU/TPU
+  default) against float32 on the same batches (STEP_COMPARED): the losses, the first
+  gradients and the BatchNorm statistics after three steps agree to bfloat16's rounding;
+  the state stays float32."""
+  l32, g32, s32, _ = shipped_steps['f32']
+  l16, g16, s16, _ = shipped_steps['run'](shipped_steps['jit_step']('bfloat16'))
+  rel = _relative_l2
   print(f'bf16 vs fp32: losses {l16} vs {l32}; first gradients {rel(g16, g32):.3g}, '
         f'BatchNorm statistics after 3 steps {rel(s16.batch_stats, s32.batch_stats):.3g} '
         '(relative L2)')
   assert np.isfinite([r['loss'] for r in l16]).all()
   for key in ('loss_c', 'loss_f'):
     np.testing.assert_allclose([r[key] for r in l16], [r[key] for r in l32], rtol=0.05, err_msg=key)
-  same_terms = [(a['loss_sub'], b['loss_sub']) for a, b in zip(l16, l32)
-                if a['num_sub_terms'] == b['num_sub_terms']]
-  assert same_terms   # step 1 at least (the same parameters)
-  np.testing.assert_allclose(*zip(*same_terms), rtol=0.05)
   assert rel(g16, g32) < 0.1
   assert rel(s16.batch_stats, s32.batch_stats) < 1e-4
   assert {x.dtype for x in jax.tree.leaves((s16.params, s16.batch_stats, s16.opt_state))
@@ -389,60 +415,78 @@ def test_evaluation_in_size_buckets_equals_one_pair_at_a_time(tmp_path):
   assert len(pics) == config.eval.num_pictures
 
 
-EQUIVALENCE = r'''
-import json, os, sys
-import jax, jax.numpy as jnp, numpy as np
-sys.path.insert(0, sys.argv[2])
+# The 4-device side of test_four_devices_equal_one_device, in a fresh interpreter with 4
+# simulated CPU devices: the first update step of `shipped_steps` (the same config, start
+# state and batch, passed in an .npz) on a 4-device mesh; writes its results to an .npz.
+FOUR_DEVICES = r'''
+import sys
+import jax, numpy as np
+sys.path.insert(0, sys.argv[3])
 from tests.test_training import smoke_config
-from xoftr_jax import data, distributed, optimizer, training
-from jax.sharding import Mesh
-config = smoke_config(sys.argv[1], batch_size=4)
-batch = next(iter(data.build_train_loader(config.data.train, 4, process_index=0, process_count=1,
-                                          worker_count=0)))
-net, init = training.build_model(config)
+from xoftr_jax import distributed, optimizer, training
+inputs = np.load(sys.argv[1], allow_pickle=False)
+from tests.test_training import STEP_COMPARED
+config = smoke_config(inputs['root'].item(), batch_size=4, **STEP_COMPARED)
+net, _ = training.build_model(config)
 tx, _ = optimizer.build_optimizer(config.optim, 4, 10)
-v = init(net, jax.random.PRNGKey(0))
-state = training.TrainState(step=jnp.zeros((), jnp.int32), params=v['params'],
-                            batch_stats=v['batch_stats'], opt_state=tx.init(v['params']),
-                            rng=jax.random.PRNGKey(1))
-keys = training.batch_keys(config)
-out = {}
-for n in (1, 4):
-  mesh = Mesh(np.asarray(jax.devices()[:n]), ('data',))
-  rep = distributed.replicated(mesh)
-  step = jax.jit(training.make_train_step(config, net, tx, return_grads=True),
-                 in_shardings=(rep, distributed.data_sharding(mesh)))
-  new, metrics, grads = step(jax.device_put(state, rep),
-                             distributed.global_batch({k: batch[k] for k in keys if k in batch}, mesh))
-  updates = jax.tree.map(lambda a, b: a - b, new.params, state.params)
-  out[n] = jax.device_get((metrics['loss'], grads, updates, new.batch_stats))
-loss1, loss4 = float(out[1][0]), float(out[4][0])
-def worst(a, b):  # largest difference relative to the largest entry, over all tensors
-  x = np.concatenate([np.ravel(t) for t in jax.tree.leaves(a)])
-  y = np.concatenate([np.ravel(t) for t in jax.tree.leaves(b)])
-  return float(np.abs(x - y).max() / np.abs(x).max())
-print(json.dumps(dict(devices=jax.device_count(), loss1=loss1, loss4=loss4,
-                      grads=worst(out[1][1], out[4][1]), updates=worst(out[1][2], out[4][2]),
-                      max_update=max(float(np.abs(u).max()) for u in jax.tree.leaves(out[1][2])),
-                      batch_stats=worst(out[1][3], out[4][3]))))
+def unflatten(prefix, like):
+  leaves = [inputs[f'{prefix}{i}'] for i in range(len(jax.tree.leaves(like)))]
+  return jax.tree.unflatten(jax.tree.structure(like), leaves)
+abstract = jax.eval_shape(training.make_create_state(net, training.build_model(config)[1], tx, 0))
+start = unflatten('state', abstract)
+batch = {k[len('batch/'):]: inputs[k] for k in inputs.files if k.startswith('batch/')}
+mesh = distributed.make_mesh()
+rep = distributed.replicated(mesh)
+step = jax.jit(training.make_train_step(config, net, tx, return_grads=True),
+               in_shardings=(rep, distributed.data_sharding(mesh)))
+new, metrics, grads = jax.device_get(step(jax.device_put(start, rep),
+                                          distributed.global_batch(batch, mesh)))
+out = {'devices': jax.device_count(), **{k: metrics[k] for k in ('loss', 'num_sub_terms')}}
+for name, tree in (('grads', grads), ('params', new.params), ('batch_stats', new.batch_stats)):
+  out.update({f'{name}{i}': x for i, x in enumerate(jax.tree.leaves(tree))})
+np.savez(sys.argv[2], **out)
 '''
 
 
 @pytest.mark.slow
-def test_four_devices_equal_one_device(pairs):
+def test_four_devices_equal_one_device(shipped_steps, pairs, tmp_path):
+  """SyncBN semantics: the same global batch of 4 on 4 devices (one pair each) and on one
+  device gives the same losses, gradients, BatchNorm statistics and update."""
+  start, batch = shipped_steps['start'], shipped_steps['batches'][0]
+  inputs = {'root': np.asarray(str(pairs))}
+  inputs.update({f'state{i}': x for i, x in enumerate(jax.tree.leaves(start))})
+  inputs.update({f'batch/{k}': v for k, v in batch.items()})
+  np.savez(tmp_path / 'inputs.npz', **inputs)
   env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=4')
-  proc = subprocess.run([sys.executable, '-c', EQUIVALENCE, str(pairs), str(REPO)], env=env,
-                        cwd=REPO, capture_output=True, text=True, timeout=900)
+  proc = subprocess.run([sys.executable, '-c', FOUR_DEVICES, str(tmp_path / 'inputs.npz'),
+                         str(tmp_path / 'out.npz'), str(REPO)], env=env, cwd=REPO,
+                        capture_output=True, text=True, timeout=900)
   assert proc.returncode == 0, proc.stderr[-3000:]
-  r = json.loads(proc.stdout.strip().splitlines()[-1])
+  four = np.load(tmp_path / 'out.npz')
+  losses, grads, _, new = shipped_steps['f32']
+  unflatten = lambda prefix, like: jax.tree.unflatten(
+      jax.tree.structure(like), [four[f'{prefix}{i}'] for i in range(len(jax.tree.leaves(like)))])
+  def worst(a, b):  # largest difference relative to the largest entry, over all tensors
+    x = np.concatenate([np.ravel(t) for t in jax.tree.leaves(a)])
+    y = np.concatenate([np.ravel(t) for t in jax.tree.leaves(b)])
+    return float(np.abs(x - y).max() / np.abs(x).max())
+  updates1 = jax.tree.map(lambda a, b: a - b, new.params, start.params)
+  updates4 = jax.tree.map(lambda a, b: a - b, unflatten('params', new.params), start.params)
+  r = dict(devices=int(four['devices']), loss1=losses[0]['loss'], loss4=float(four['loss']),
+           grads=worst(grads, unflatten('grads', grads)), updates=worst(updates1, updates4),
+           max_update=max(float(np.abs(u).max()) for u in jax.tree.leaves(updates1)),
+           batch_stats=worst(new.batch_stats, unflatten('batch_stats', new.batch_stats)))
+  print(r)
   assert r['devices'] == 4
   assert r['loss4'] == pytest.approx(r['loss1'], rel=1e-5)
+  # The sub-pixel loss's terms (counted, not trained here: see STEP_COMPARED) are the same.
+  assert float(four['num_sub_terms']) == losses[0]['num_sub_terms'] > 0
   # Same global batch: only the reduction order differs between 1 and 4 devices, so
   # gradients and BatchNorm statistics agree to float32 rounding (~1e-6 relative).
   assert r['grads'] < 1e-5 and r['batch_stats'] < 1e-5, r
   # Adam's first step divides by |g| + eps, which magnifies the rounding of the
   # near-zero gradient entries: the updated parameters agree to a few percent of
-  # one step (a step being ~lr = 5e-5 here), i.e. to ~1e-6 in absolute terms.
+  # one step, i.e. to ~1e-6 in absolute terms.
   assert r['updates'] < 0.05, r
   assert r['updates'] * r['max_update'] < 5e-6, r
 
