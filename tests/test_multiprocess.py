@@ -13,8 +13,11 @@ deadlock fails the test at its timeout instead of hanging CI.
 
 Kept small (64-px images, a 1-layer-pair transformer, 2 + 1 steps, XLA's
 cheapest CPU backend options: compile time dominates). Process 0 reads the
-compilation cache on resuming; process 1 compiles again (JAX caches process 0's
-programs only). JAX_SHARE_BINARY_BETWEEN_HOSTS (process 0 compiles the programs
+compilation cache on resuming; process 1 compiles again: JAX writes process 0's
+programs only, and process 1's cache keys differ anyway (JAX_DEBUG_LOG_MODULES=
+jax._src.cache_key, session of 2026-12-15: the accelerator-config fingerprint, the
+compile options and the IR of 32 of 50 programs differ between the two processes).
+JAX_SHARE_BINARY_BETWEEN_HOSTS (process 0 compiles the programs
 spanning both processes and sends them to process 1) was tried: the first
 matching run hung, both processes idle in a futex wait after process 0's compile.
 """
