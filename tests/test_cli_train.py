@@ -77,6 +77,9 @@ def test_config_file_variant_and_key_errors_are_one_line(tmp_path):
            (['--config=cpu_smoke', '--config.batch_size=2', '--config.optim.batch_size=3'],
             "--config.optim.batch_size: config.optim has no key 'batch_size'"),
            (['--config', 'xoftr_tiny_general:scratch', '--config.nokey', '1'],
+            "--config.nokey: config has no key 'nokey'"),
+           # an indexed key is left alone; ml_collections' single-dash form is read
+           (['--config=cpu_smoke', '--config.optim.milestones[0]=3', '-config.nokey=1'],
             "--config.nokey: config has no key 'nokey'")]
   for args, message in cases:
     code, _, err = _run(['train.py', *args, '--workdir', str(tmp_path / 'run')])

@@ -33,6 +33,21 @@ def test_unknown_config_is_a_clear_error(tmp_path):
     config_utils.from_official({'fine': {'denser': True}})
 
 
+def test_config_variants_and_paths_with_a_colon(tmp_path):
+  """`NAME:ARG` / `PATH:ARG` pass ARG to get_config; a file whose own path holds a ':'
+  (a timestamped run directory) loads as it is, with or without a variant."""
+  assert config_utils.load_config('xoftr_tiny_general:scratch').optim.canonical_lr == 1.6e-2
+  folder = tmp_path / 'run:07'
+  folder.mkdir()
+  (folder / 'c.py').write_text('def get_config(arg="plain"):\n'
+                               '  from xoftr_jax.configs import xoftr_tiny\n'
+                               '  c = xoftr_tiny.get_config()\n  c.name = arg\n  return c\n')
+  assert config_utils.load_config(str(folder / 'c.py')).name == 'plain'
+  assert config_utils.load_config(f'{folder / "c.py"}:other').name == 'other'
+  with pytest.raises(FileNotFoundError, match=r'run:07/none.py does not exist'):
+    config_utils.load_config(f'{folder / "none.py"}:x')
+
+
 def test_overrides_set_dotted_keys_on_a_copy():
   base = config_utils.load_config('xoftr_tiny')
   key, value = config_utils.parse_override('model.match_coarse.thr=0.5')

@@ -309,20 +309,21 @@ def test_training_precision_policy(pairs):
 
 # The compared update steps (bfloat16 against float32, 4 devices against 1): no predicted
 # coarse match passes (thr 1), so the fine windows are the ground-truth ones in every run;
-# and the sub-pixel loss is computed (a metric) but not trained (weight 0). The official
-# sub-pixel loss keeps only the matches within 1e-4 of their epipolar line, weighted 1e4: one
-# keypoint moved by bfloat16 rounding across that cut changes the term count (3 vs 4 at step
-# 1 at batch 4) and with it nearly the whole gradient (relative L2 0.99), which would test
-# the cut rather than the precision.
-STEP_COMPARED = {'model.match_coarse.thr': 1.0, 'loss.sub_weight': 0.0,
+# and the sub-pixel loss weighs 1 instead of the official 1e4. That loss keeps only the
+# matches within 1e-4 of their epipolar line: one keypoint moved by bfloat16 rounding across
+# that cut changes the term count (3 vs 4 at step 1 at batch 4), and at weight 1e4 nearly
+# the whole gradient with it (relative L2 0.99), which would test the cut rather than the
+# precision. At weight 1 the term is still trained and compared (its value, its count).
+STEP_COMPARED = {'model.match_coarse.thr': 1.0, 'loss.sub_weight': 1.0,
                  'train_precision.compute_dtype': 'float32'}
 
 
 @pytest.fixture(scope='module')
 def shipped_steps(pairs):
-  """The shipped weights, three batches of 4 and the float32 update step that returns
-  its gradients, jitted once on a 1-device mesh: the bfloat16 test's reference and the
-  1-device side of the 4-device test (one compile for both). See STEP_COMPARED."""
+  """The shipped weights, three batches of 4, and three float32 update steps (the step
+  returns its gradients; jitted once on a 1-device mesh, STEP_COMPARED): the bfloat16
+  test's reference and, its first step, the 1-device side of the 4-device test (one
+  compile for both). `jit_step(dtype)` and `run(step)` give the same for another dtype."""
   import jax.numpy as jnp
   from xoftr_jax import checkpoint, data, distributed, model as model_lib, objectives, optimizer
   from xoftr_jax import pretrained, training
@@ -370,7 +371,8 @@ def test_bfloat16_steps_run_and_stay_close_to_float32(shipped_steps):
   """Three update steps from the shipped weights with bfloat16 operands (the GPU/TPU
   default) against float32 on the same batches (STEP_COMPARED): the losses, the first
   gradients and the BatchNorm statistics after three steps agree to bfloat16's rounding;
-  the state stays float32."""
+  the state stays float32. The sub-pixel loss is compared where both runs keep the same
+  number of terms."""
   l32, g32, s32, _ = shipped_steps['f32']
   l16, g16, s16, _ = shipped_steps['run'](shipped_steps['jit_step']('bfloat16'))
   rel = _relative_l2
@@ -380,6 +382,12 @@ def test_bfloat16_steps_run_and_stay_close_to_float32(shipped_steps):
   assert np.isfinite([r['loss'] for r in l16]).all()
   for key in ('loss_c', 'loss_f'):
     np.testing.assert_allclose([r[key] for r in l16], [r[key] for r in l32], rtol=0.05, err_msg=key)
+  same_terms = [(a['loss_sub'], b['loss_sub']) for a, b in zip(l16, l32)
+                if a['num_sub_terms'] == b['num_sub_terms'] > 0]
+  assert same_terms
+  # Its kept distances (under 1e-4) are differences of keypoints tens of pixels from the
+  # origin: bfloat16 features move them by several percent (5-8% here at equal counts).
+  np.testing.assert_allclose(*zip(*same_terms), rtol=0.15)
   assert rel(g16, g32) < 0.1
   assert rel(s16.batch_stats, s32.batch_stats) < 1e-4
   assert {x.dtype for x in jax.tree.leaves((s16.params, s16.batch_stats, s16.opt_state))
@@ -427,12 +435,12 @@ from xoftr_jax import distributed, optimizer, training
 inputs = np.load(sys.argv[1], allow_pickle=False)
 from tests.test_training import STEP_COMPARED
 config = smoke_config(inputs['root'].item(), batch_size=4, **STEP_COMPARED)
-net, _ = training.build_model(config)
+net, init = training.build_model(config)
 tx, _ = optimizer.build_optimizer(config.optim, 4, 10)
 def unflatten(prefix, like):
   leaves = [inputs[f'{prefix}{i}'] for i in range(len(jax.tree.leaves(like)))]
   return jax.tree.unflatten(jax.tree.structure(like), leaves)
-abstract = jax.eval_shape(training.make_create_state(net, training.build_model(config)[1], tx, 0))
+abstract = jax.eval_shape(training.make_create_state(net, init, tx, 0))
 start = unflatten('state', abstract)
 batch = {k[len('batch/'):]: inputs[k] for k in inputs.files if k.startswith('batch/')}
 mesh = distributed.make_mesh()
@@ -441,7 +449,7 @@ step = jax.jit(training.make_train_step(config, net, tx, return_grads=True),
                in_shardings=(rep, distributed.data_sharding(mesh)))
 new, metrics, grads = jax.device_get(step(jax.device_put(start, rep),
                                           distributed.global_batch(batch, mesh)))
-out = {'devices': jax.device_count(), **{k: metrics[k] for k in ('loss', 'num_sub_terms')}}
+out = {'devices': jax.device_count(), **{k: metrics[k] for k in ('loss', 'loss_sub', 'num_sub_terms')}}
 for name, tree in (('grads', grads), ('params', new.params), ('batch_stats', new.batch_stats)):
   out.update({f'{name}{i}': x for i, x in enumerate(jax.tree.leaves(tree))})
 np.savez(sys.argv[2], **out)
@@ -457,7 +465,8 @@ def test_four_devices_equal_one_device(shipped_steps, pairs, tmp_path):
   inputs.update({f'state{i}': x for i, x in enumerate(jax.tree.leaves(start))})
   inputs.update({f'batch/{k}': v for k, v in batch.items()})
   np.savez(tmp_path / 'inputs.npz', **inputs)
-  env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=4')
+  env = dict(os.environ, XLA_FLAGS=(os.environ.get('XLA_FLAGS', '') +  # pytest's side's flags
+                                    ' --xla_force_host_platform_device_count=4').strip())
   proc = subprocess.run([sys.executable, '-c', FOUR_DEVICES, str(tmp_path / 'inputs.npz'),
                          str(tmp_path / 'out.npz'), str(REPO)], env=env, cwd=REPO,
                         capture_output=True, text=True, timeout=900)
@@ -479,8 +488,9 @@ def test_four_devices_equal_one_device(shipped_steps, pairs, tmp_path):
   print(r)
   assert r['devices'] == 4
   assert r['loss4'] == pytest.approx(r['loss1'], rel=1e-5)
-  # The sub-pixel loss's terms (counted, not trained here: see STEP_COMPARED) are the same.
+  # The sub-pixel loss: the same terms (the fine windows of all 4 pairs), the same mean.
   assert float(four['num_sub_terms']) == losses[0]['num_sub_terms'] > 0
+  assert float(four['loss_sub']) == pytest.approx(losses[0]['loss_sub'], rel=1e-4)
   # Same global batch: only the reduction order differs between 1 and 4 devices, so
   # gradients and BatchNorm statistics agree to float32 rounding (~1e-6 relative).
   assert r['grads'] < 1e-5 and r['batch_stats'] < 1e-5, r

@@ -25,6 +25,7 @@ exit status 2; `--debug` shows the traceback instead.
 import importlib.util
 import os
 import pathlib
+import re
 import sys
 import traceback
 
@@ -94,17 +95,23 @@ def _parse_flags(argv):
 
 
 def _unknown_override(argv: list[str]) -> cli.UsageError | None:
-  """The first `--config.a.b=v` whose key the loaded config (`--config`) lacks, if any."""
-  config_value = next((a[len('--config='):] for a in argv if a.startswith('--config=')), None)
-  if config_value is None and '--config' in argv[:-1]:
-    config_value = argv[argv.index('--config') + 1]
+  """The first `--config.a.b=v` (or `-config.`, `--noconfig.`, as ml_collections accepts)
+  whose key the loaded config (the last `--config`) lacks, if any. Indexed keys
+  (`a[0]`) are left to ml_collections' own error."""
+  config_value = None
+  for i, item in enumerate(argv):
+    if item.startswith('--config='):
+      config_value = item[len('--config='):]
+    elif item == '--config' and i + 1 < len(argv):
+      config_value = argv[i + 1]
   try:
     config = config_utils.load_config(resolve_config(config_value))
   except Exception:  # pylint: disable=broad-except  (reported by absl's own error instead)
     return None
   for item in argv:
-    if item.startswith('--config.'):
-      key = item[len('--config.'):].split('=')[0]
+    override = re.match(r'-{1,2}(?:no)?config\.([^=\[]+)(=|$)', item)
+    if override:
+      key = override.group(1)
       if not config_utils.has_key(config, key):
         parent, _, leaf = key.rpartition('.')
         return cli.UsageError(f'--config.{key}: config{"." * bool(parent)}{parent} has no key '

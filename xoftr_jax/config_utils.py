@@ -48,8 +48,12 @@ COMPUTE_DTYPES = ('auto', 'float32', 'bfloat16')
 
 def load_config(name_or_path: str = 'xoftr_default') -> ml_collections.ConfigDict:
   """`get_config()` of `configs/<name>.py` (e.g. 'xoftr_small') or of a config file path;
-  `NAME:ARG` / `PATH:ARG` calls `get_config(ARG)` (a variant, as absl's config flags do)."""
-  name_or_path, sep, arg = name_or_path.partition(':')
+  `NAME:ARG` / `PATH:ARG` calls `get_config(ARG)` (a variant, as absl's config flags do).
+  A config file whose own path holds a ':' is loaded as it is."""
+  given, sep, arg = name_or_path, '', ''
+  if not pathlib.Path(given).is_file():
+    head, sep, arg = given.rpartition(':')
+    name_or_path = head if sep else given
   path = pathlib.Path(name_or_path)
   if path.suffix == '.py':
     if not path.is_file():
@@ -61,10 +65,10 @@ def load_config(name_or_path: str = 'xoftr_default') -> ml_collections.ConfigDic
     try:
       module = importlib.import_module(f'xoftr_jax.configs.{name_or_path}')
     except (ModuleNotFoundError, ValueError) as e:
-      raise ValueError(f'unknown config {name_or_path!r}: give a name in configs/ '
+      raise ValueError(f'unknown config {given!r}: give a name in configs/ '
                        '(xoftr_default, xoftr_small) or a path to a .py config') from e
   if not callable(getattr(module, 'get_config', None)):
-    raise ValueError(f'config {name_or_path!r} has no get_config()')
+    raise ValueError(f'config {given!r} has no get_config()')
   return module.get_config(arg) if sep else module.get_config()
 
 
