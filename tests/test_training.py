@@ -358,13 +358,26 @@ def shipped_steps(pairs):
     return losses, jax.device_get(first[0]), jax.device_get(state), jax.device_get(first[1])
 
   f32 = run(jit_step('float32'))
-  return dict(config=config, start=jax.device_get(start), batches=batches, f32=f32,
-              jit_step=jit_step, run=run)
+  return dict(start=jax.device_get(start), batches=batches, f32=f32, jit_step=jit_step, run=run)
+
+
+def _flat(tree) -> np.ndarray:
+  return np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)]).astype(np.float64)
 
 
 def _relative_l2(a, b) -> float:
-  flat = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)]).astype(np.float64)
-  return float(np.linalg.norm(flat(a) - flat(b)) / np.linalg.norm(flat(b)))
+  return float(np.linalg.norm(_flat(a) - _flat(b)) / np.linalg.norm(_flat(b)))
+
+
+def tree_to_npz(prefix: str, tree) -> dict:
+  """A pytree's leaves as .npz entries `prefix0, prefix1, ...` (`tree_from_npz` reads them)."""
+  return {f'{prefix}{i}': np.asarray(x) for i, x in enumerate(jax.tree.leaves(tree))}
+
+
+def tree_from_npz(npz, prefix: str, like):
+  """The pytree of `like`'s structure whose leaves `tree_to_npz` wrote under `prefix`."""
+  n = len(jax.tree.leaves(like))
+  return jax.tree.unflatten(jax.tree.structure(like), [npz[f'{prefix}{i}'] for i in range(n)])
 
 
 def test_bfloat16_steps_run_and_stay_close_to_float32(shipped_steps):
@@ -430,18 +443,13 @@ FOUR_DEVICES = r'''
 import sys
 import jax, numpy as np
 sys.path.insert(0, sys.argv[3])
-from tests.test_training import smoke_config
+from tests.test_training import STEP_COMPARED, smoke_config, tree_from_npz, tree_to_npz
 from xoftr_jax import distributed, optimizer, training
 inputs = np.load(sys.argv[1], allow_pickle=False)
-from tests.test_training import STEP_COMPARED
 config = smoke_config(inputs['root'].item(), batch_size=4, **STEP_COMPARED)
 net, init = training.build_model(config)
 tx, _ = optimizer.build_optimizer(config.optim, 4, 10)
-def unflatten(prefix, like):
-  leaves = [inputs[f'{prefix}{i}'] for i in range(len(jax.tree.leaves(like)))]
-  return jax.tree.unflatten(jax.tree.structure(like), leaves)
-abstract = jax.eval_shape(training.make_create_state(net, init, tx, 0))
-start = unflatten('state', abstract)
+start = tree_from_npz(inputs, 'state', jax.eval_shape(training.make_create_state(net, init, tx, 0)))
 batch = {k[len('batch/'):]: inputs[k] for k in inputs.files if k.startswith('batch/')}
 mesh = distributed.make_mesh()
 rep = distributed.replicated(mesh)
@@ -451,7 +459,7 @@ new, metrics, grads = jax.device_get(step(jax.device_put(start, rep),
                                           distributed.global_batch(batch, mesh)))
 out = {'devices': jax.device_count(), **{k: metrics[k] for k in ('loss', 'loss_sub', 'num_sub_terms')}}
 for name, tree in (('grads', grads), ('params', new.params), ('batch_stats', new.batch_stats)):
-  out.update({f'{name}{i}': x for i, x in enumerate(jax.tree.leaves(tree))})
+  out.update(tree_to_npz(name, tree))
 np.savez(sys.argv[2], **out)
 '''
 
@@ -461,8 +469,7 @@ def test_four_devices_equal_one_device(shipped_steps, pairs, tmp_path):
   """SyncBN semantics: the same global batch of 4 on 4 devices (one pair each) and on one
   device gives the same losses, gradients, BatchNorm statistics and update."""
   start, batch = shipped_steps['start'], shipped_steps['batches'][0]
-  inputs = {'root': np.asarray(str(pairs))}
-  inputs.update({f'state{i}': x for i, x in enumerate(jax.tree.leaves(start))})
+  inputs = {'root': np.asarray(str(pairs)), **tree_to_npz('state', start)}
   inputs.update({f'batch/{k}': v for k, v in batch.items()})
   np.savez(tmp_path / 'inputs.npz', **inputs)
   env = dict(os.environ, XLA_FLAGS=(os.environ.get('XLA_FLAGS', '') +  # pytest's side's flags
@@ -473,11 +480,9 @@ def test_four_devices_equal_one_device(shipped_steps, pairs, tmp_path):
   assert proc.returncode == 0, proc.stderr[-3000:]
   four = np.load(tmp_path / 'out.npz')
   losses, grads, _, new = shipped_steps['f32']
-  unflatten = lambda prefix, like: jax.tree.unflatten(
-      jax.tree.structure(like), [four[f'{prefix}{i}'] for i in range(len(jax.tree.leaves(like)))])
+  unflatten = lambda prefix, like: tree_from_npz(four, prefix, like)
   def worst(a, b):  # largest difference relative to the largest entry, over all tensors
-    x = np.concatenate([np.ravel(t) for t in jax.tree.leaves(a)])
-    y = np.concatenate([np.ravel(t) for t in jax.tree.leaves(b)])
+    x, y = _flat(a), _flat(b)
     return float(np.abs(x - y).max() / np.abs(x).max())
   updates1 = jax.tree.map(lambda a, b: a - b, new.params, start.params)
   updates4 = jax.tree.map(lambda a, b: a - b, unflatten('params', new.params), start.params)

@@ -69,14 +69,20 @@ def resolve_config(value: str) -> str:
   return importlib.util.find_spec(f'xoftr_jax.configs.{name}').origin + sep + arg
 
 
+def _config_values(argv: list[str]):
+  """(index in argv, prefix, value) of every `--config=VALUE` / `--config VALUE`."""
+  for i, item in enumerate(argv):
+    if item.startswith('--config='):
+      yield i, '--config=', item[len('--config='):]
+    elif item == '--config' and i + 1 < len(argv):
+      yield i + 1, '', argv[i + 1]
+
+
 def _resolve_config_flag(argv: list[str]) -> list[str]:
   """argv with `--config NAME` / `--config=NAME` resolved (`resolve_config`)."""
   out = list(argv)
-  for i, item in enumerate(out):
-    if item.startswith('--config='):
-      out[i] = '--config=' + resolve_config(item[len('--config='):])
-    elif item == '--config' and i + 1 < len(out):
-      out[i + 1] = resolve_config(out[i + 1])
+  for i, prefix, value in _config_values(argv):
+    out[i] = prefix + resolve_config(value)
   return out
 
 
@@ -98,14 +104,9 @@ def _unknown_override(argv: list[str]) -> cli.UsageError | None:
   """The first `--config.a.b=v` (or `-config.`, `--noconfig.`, as ml_collections accepts)
   whose key the loaded config (the last `--config`) lacks, if any. Indexed keys
   (`a[0]`) are left to ml_collections' own error."""
-  config_value = None
-  for i, item in enumerate(argv):
-    if item.startswith('--config='):
-      config_value = item[len('--config='):]
-    elif item == '--config' and i + 1 < len(argv):
-      config_value = argv[i + 1]
+  values = [value for _, _, value in _config_values(argv)]
   try:
-    config = config_utils.load_config(resolve_config(config_value))
+    config = config_utils.load_config(resolve_config(values[-1]))
   except Exception:  # pylint: disable=broad-except  (reported by absl's own error instead)
     return None
   for item in argv:
