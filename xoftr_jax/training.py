@@ -54,7 +54,8 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 
 from xoftr_jax import checkpoint as weights_lib
 from xoftr_jax import data as data_lib
-from xoftr_jax import config_utils, distributed, layers, mim, objectives, optimizer, visualize
+from xoftr_jax import config_utils, distributed, layers, mim, objectives, optimizer, runtime
+from xoftr_jax import visualize
 from xoftr_jax import homography as homography_lib
 from xoftr_jax.api import bucket_shape
 from xoftr_jax import model as model_lib
@@ -594,6 +595,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
   t0 = time.perf_counter()
   compiled_step = train_step.lower(state, batch).compile()
   compile_seconds = time.perf_counter() - t0
+  runtime.release_compile_memory()   # the compile's freed heap, before the step's temporaries
   tqdm.tqdm.write(f'compiled the update step in {compile_seconds:.1f} s')
   distributed.barrier('compiled')   # the first step's collectives start together
   bar = tqdm.tqdm(total=total_steps, initial=start, desc='train', unit='step',

@@ -465,7 +465,8 @@ class ProbeResult(NamedTuple):
 
 
 def make_probe(loss_fn):
-  """jit `(params, batch_stats, batch, deltas, flips) -> ProbeResult`, and `site_info`.
+  """`(params, batch_stats, batch, deltas, flips) -> ProbeResult` (jitted, compiled at
+  its first call), and `site_info`.
 
   `loss_fn(params, batch_stats, batch) -> (loss, (terms, stats, aux))`.
   `site_info(params, batch_stats, batch)` -> ({site: ShapeDtypeStruct of the
@@ -480,10 +481,20 @@ def make_probe(loss_fn):
   grad_fn = jax.value_and_grad(wrapped, argnums=(0, 1), has_aux=True)
 
   @jax.jit
-  def probe(params, batch_stats, batch, deltas, flips):
+  def step(params, batch_stats, batch, deltas, flips):
     (_, (terms, stats, aux, pre, inputs)), (grads, cot) = grad_fn(params, deltas, batch_stats,
                                                                   batch, flips)
     return ProbeResult(terms, grads, stats, aux, pre, inputs, cot)
+
+  compiled = []
+
+  def probe(*args):
+    if not compiled:
+      compiled.append(step.lower(*args).compile())
+      # The compile's freed heap would otherwise sit under the step's temporaries
+      # (measured on the MIM fixture step: 3.72 GB peak without, 3.27 GB with).
+      runtime.release_compile_memory()
+    return compiled[0](*args)
 
   def site_info(params, batch_stats, batch):
     relus = ReluSites()
