@@ -6,7 +6,9 @@ xoftr_jax.tools.train, has the flags and their documentation).
 """
 import sys
 
-from xoftr_jax.tools import train
+from xoftr_jax import runtime
 
 if __name__ == '__main__':
+  runtime.reexec_with_hugepage_malloc()
+  from xoftr_jax.tools import train
   sys.exit(train.main(prog='python train.py'))

@@ -9,6 +9,14 @@ A synthetic batch (textured images, a known homography) feeds the full jitted
 update step of train.py (supervision, model, losses, gradients, AdamW). Each
 config runs in its own subprocess so the peak RSS belongs to it.
 
+Process environments side by side (`--env NAME:VAR=VALUE,...`, repeatable; `VAR=` sets
+an empty value), each config in a fresh process per environment and round, step time and
+compile time also as ratios to the first environment:
+
+    python tools/benchmark_train.py --configs xoftr_tiny --size 320 --batch 4 \
+        --objective pretrain --env 4k:GLIBC_TUNABLES= \
+        --env thp:GLIBC_TUNABLES=glibc.malloc.hugetlb=1 --rounds 2
+
 XLA compile options side by side (`--xla`, repeatable; `default:` for none):
 
     python tools/benchmark_train.py --configs configs/cpu_smoke.py --size 128 \
@@ -43,6 +51,7 @@ timed steps ran, as ratios to the official.
 """
 import argparse
 import json
+import os
 import pathlib
 import resource
 import statistics
@@ -354,7 +363,10 @@ def main(argv=None) -> int:
   parser.add_argument('--program', default='step', choices=('step', 'optimizer', 'optimizer-flat'),
                       help="--xla: the whole update step, the optimiser's update alone, or that "
                       "on one ravelled vector inside the update (the state kept per leaf)")
-  parser.add_argument('--rounds', type=int, default=1, help='--xla: processes (variant order rotated)')
+  parser.add_argument('--rounds', type=int, default=1,
+                      help='--xla, --env: processes per variant (variant order rotated)')
+  parser.add_argument('--env', action='append',
+                      help='NAME:VAR=VALUE,...: run each config in this environment too (repeatable)')
   parser.add_argument('--one', help=argparse.SUPPRESS)
   parser.add_argument('--xla-one', nargs=2, help=argparse.SUPPRESS)   # internal: config first
   parser.add_argument('--worker', nargs=3, help=argparse.SUPPRESS)   # internal: kind job out
@@ -371,19 +383,44 @@ def main(argv=None) -> int:
   if args.one:
     print(json.dumps(measure(args, args.one)))
     return 0
+  try:
+    envs = [_parse_env(e) for e in args.env] if args.env else [('', {})]
+  except ValueError as e:
+    parser.error(str(e))
   rows = []
   for name in args.configs:
     cmd = [sys.executable, __file__, '--one', name, '--size', str(args.size), '--batch',
            str(args.batch), '--steps', str(args.steps), '--objective', args.objective]
-    rows.append(json.loads(subprocess.run(cmd, check=True, capture_output=True,
-                                          text=True).stdout.strip().splitlines()[-1]))
-  print(f'{args.objective} step, {args.size}x{args.size}, batch {args.batch}, device {rows[0]["device"]}')
-  print(f"{'config':>16s} {'params M':>9s} {'compile s':>9s} {'step s':>8s} {'steps/s':>8s} "
-        f"{'pairs/s':>8s} {'peak RSS MiB':>12s}")
+    runs = {label: [] for label, _ in envs}
+    for r in range(args.rounds if args.env else 1):
+      for label, env in envs[r % len(envs):] + envs[:r % len(envs)]:   # order rotated by round
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True,
+                             env=dict(os.environ, **env)).stdout
+        runs[label].append(json.loads(out.strip().splitlines()[-1]))
+    for label, _ in envs:
+      median = lambda key: statistics.median(x[key] for x in runs[label])
+      rows.append(dict(runs[label][0], env=label, compile_s=median('compile_s'),
+                       step_s=median('step_s'), peak_rss_mib=max(x['peak_rss_mib'] for x in runs[label])))
+  print(f'{args.objective} step, {args.size}x{args.size}, batch {args.batch}, device {rows[0]["device"]}'
+        + (f', median of {args.rounds} processes per environment' if args.env else ''))
+  print(f"{'config':>16s} {'env':>8s} {'params M':>9s} {'compile s':>9s} {'step s':>8s} "
+        f"{'steps/s':>8s} {'pairs/s':>8s} {'peak RSS MiB':>12s} {'step ratio':>10s} {'compile ratio':>13s}")
   for r in rows:
-    print(f"{r['config']:>16s} {r['params_m']:9.2f} {r['compile_s']:9.1f} {r['step_s']:8.3f} "
-          f"{1 / r['step_s']:8.2f} {args.batch / r['step_s']:8.2f} {r['peak_rss_mib']:12.0f}")
+    base = next(b for b in rows if b['config'] == r['config'])
+    print(f"{r['config']:>16s} {r['env']:>8s} {r['params_m']:9.2f} {r['compile_s']:9.1f} "
+          f"{r['step_s']:8.3f} {1 / r['step_s']:8.2f} {args.batch / r['step_s']:8.2f} "
+          f"{r['peak_rss_mib']:12.0f} {r['step_s'] / base['step_s']:10.2f} "
+          f"{r['compile_s'] / base['compile_s']:13.2f}")
   return 0
+
+
+def _parse_env(spec: str) -> tuple:
+  """'NAME:VAR=VALUE,VAR=VALUE' -> (NAME, {VAR: VALUE})."""
+  name, sep, assignments = spec.partition(':')
+  env = dict(a.split('=', 1) for a in assignments.split(',') if a) if sep else {}
+  if not sep or not name or any('=' not in a for a in assignments.split(',') if a):
+    raise ValueError(f'--env {spec!r}: expected NAME:VAR=VALUE[,VAR=VALUE]')
+  return name, env
 
 
 if __name__ == '__main__':

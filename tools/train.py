@@ -32,7 +32,7 @@ import traceback
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from xoftr_jax import cli, config_utils
+from xoftr_jax import cli, config_utils, runtime
 
 _CONFIG = config_flags.DEFINE_config_file('config', None, 'Run config: a .py file, or the name '
                                           'of a packaged config (xoftr_jax.configs), each with '
@@ -183,4 +183,5 @@ def main(argv=None, prog: str = 'xoftr-jax train') -> int:
 
 
 if __name__ == '__main__':
+  runtime.reexec_with_hugepage_malloc()
   sys.exit(main(prog='python -m xoftr_jax.tools.train'))

@@ -1,5 +1,5 @@
 import sys
 
-from xoftr_jax.cli import main
+from xoftr_jax import cli
 
-sys.exit(main())
+sys.exit(cli.run())

@@ -30,7 +30,7 @@ import warnings
 import numpy as np
 
 import xoftr_jax
-from xoftr_jax import config_utils
+from xoftr_jax import config_utils, runtime
 
 
 class UsageError(Exception):
@@ -420,6 +420,13 @@ def run_tool(name: str, argv) -> int:
   import importlib  # pylint: disable=import-outside-toplevel
   module = importlib.import_module(f'xoftr_jax.tools.{TOOLS[name][0]}')
   return module.main(list(argv), prog=f'xoftr-jax {name}') or 0
+
+
+def run() -> int:
+  """The `xoftr-jax` command and `python -m xoftr_jax`: `main()` with huge pages for
+  the heap (`runtime.reexec_with_hugepage_malloc`)."""
+  runtime.reexec_with_hugepage_malloc()
+  return main()
 
 
 def main(argv=None) -> int:

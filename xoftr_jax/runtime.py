@@ -1,5 +1,5 @@
 """Process-level settings for running the model: XLA:CPU compiler options, heap trimming,
-and resetting the peak-RSS meter.
+huge pages for the heap, and resetting the peak-RSS meter.
 
 Nothing here changes the model's numbers; it only concerns how the jitted
 program is compiled and how the process uses memory. JAX is imported only
@@ -9,7 +9,10 @@ without loading it.
 import ctypes
 import ctypes.util
 import functools
-from typing import Optional
+import os
+import re
+import sys
+from typing import Mapping, Optional
 
 # XLA:CPU gives convolutions to YNNPACK by default; its own (Eigen) kernels run
 # this backbone's convolutions faster (the stride-2 ones about 3x), while
@@ -49,6 +52,65 @@ def release_compile_memory() -> None:
   trim = getattr(ctypes.CDLL(libc), 'malloc_trim', None) if libc else None
   if trim is not None:
     trim(0)
+
+
+# XLA:CPU allocates each execution's buffers afresh; glibc serves the large ones
+# with a new mmap each time, so every step touches all of its temporaries as new
+# 4-KiB pages. The tunable has glibc ask for transparent huge pages (madvise) on
+# its mmaps: measured on the MIM fixture's update step (2.4 GB of temporaries,
+# 2-core CPU, 4 runs each), 690k page faults and 1.4 s of system time per step
+# fall to ~5k and 0.17 s, and the step takes 0.53x the wall time; same peak RSS.
+HUGEPAGE_TUNABLE = 'glibc.malloc.hugetlb=1'
+HUGEPAGE_SWITCH = 'XOFTR_HUGEPAGE_MALLOC'     # '0': never re-execute; set to '1' by the re-execution
+_THP_MODE = '/sys/kernel/mm/transparent_hugepage/enabled'
+
+
+def _thp_mode() -> str:
+  """The kernel's transparent-huge-page mode ('always', 'madvise', 'never'); '' if unknown."""
+  try:
+    with open(_THP_MODE) as f:
+      found = re.search(r'\[(\w+)\]', f.read())
+  except OSError:
+    return ''
+  return found.group(1) if found else ''
+
+
+def _glibc_version() -> tuple:
+  try:
+    found = re.fullmatch(r'glibc (\d+)\.(\d+).*', os.confstr('CS_GNU_LIBC_VERSION') or '')
+  except (ValueError, OSError):   # not glibc, or no confstr
+    return ()
+  return tuple(map(int, found.groups())) if found else ()
+
+
+def hugepage_malloc_env(environ: Mapping[str, str] = os.environ, thp_mode: Optional[str] = None,
+                        glibc: Optional[tuple] = None) -> Optional[dict]:
+  """The environment to run this process again with `HUGEPAGE_TUNABLE` added to
+  GLIBC_TUNABLES; None where that would change nothing or is not wanted: not
+  glibc >= 2.35 (the tunable's first release), a kernel whose huge pages are
+  'always' (already used) or 'never', the tunable already set, or
+  `XOFTR_HUGEPAGE_MALLOC` set (to '0' by a user; to '1' by a re-execution)."""
+  thp_mode = _thp_mode() if thp_mode is None else thp_mode
+  glibc = _glibc_version() if glibc is None else glibc
+  tunables = environ.get('GLIBC_TUNABLES', '')
+  if (HUGEPAGE_SWITCH in environ or 'glibc.malloc.hugetlb' in tunables or thp_mode != 'madvise'
+      or not glibc or glibc < (2, 35)):
+    return None
+  return dict(environ, GLIBC_TUNABLES=':'.join(filter(None, (tunables, HUGEPAGE_TUNABLE))),
+              **{HUGEPAGE_SWITCH: '1'})
+
+
+def reexec_with_hugepage_malloc() -> None:
+  """Runs this process's command again, at once, with `hugepage_malloc_env()` (nothing
+  to do where that is None). For command-line entry points only (train.py, the
+  `xoftr-jax` command, the tools run as scripts), before any work: the glibc
+  tunable is read at process start, so it cannot be turned on from inside."""
+  env = hugepage_malloc_env()
+  if env is None or not getattr(sys, 'orig_argv', None):
+    return
+  sys.stdout.flush()
+  sys.stderr.flush()
+  os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
 
 
 def reset_peak_rss() -> bool:

@@ -1,0 +1,45 @@
+"""Process-level settings (`xoftr_jax.runtime`): huge pages for the heap of the entry points."""
+import os
+import subprocess
+import sys
+
+import pytest
+
+from xoftr_jax import runtime
+
+GLIBC = (2, 36)
+
+
+def test_hugepage_env_is_added_only_where_it_changes_something():
+  env = runtime.hugepage_malloc_env({'PATH': '/bin'}, 'madvise', GLIBC)
+  assert env == {'PATH': '/bin', 'GLIBC_TUNABLES': runtime.HUGEPAGE_TUNABLE,
+                 runtime.HUGEPAGE_SWITCH: '1'}
+  # Other tunables are kept, the new one appended.
+  env = runtime.hugepage_malloc_env({'GLIBC_TUNABLES': 'glibc.malloc.arena_max=2'}, 'madvise', GLIBC)
+  assert env['GLIBC_TUNABLES'] == f'glibc.malloc.arena_max=2:{runtime.HUGEPAGE_TUNABLE}'
+  for environ, mode, glibc in [({}, 'always', GLIBC),      # the kernel already uses them
+                               ({}, 'never', GLIBC),       # nothing to gain
+                               ({}, '', GLIBC),            # no /sys entry (not Linux)
+                               ({}, 'madvise', (2, 34)),   # before the tunable existed
+                               ({}, 'madvise', ()),        # not glibc (musl, macOS)
+                               ({'GLIBC_TUNABLES': 'glibc.malloc.hugetlb=0'}, 'madvise', GLIBC),
+                               ({runtime.HUGEPAGE_SWITCH: '0'}, 'madvise', GLIBC),   # opted out
+                               ({runtime.HUGEPAGE_SWITCH: '1'}, 'madvise', GLIBC)]:  # re-executed
+    assert runtime.hugepage_malloc_env(environ, mode, glibc) is None, (environ, mode, glibc)
+
+
+def test_reexecution_keeps_the_process_and_its_command_line():
+  if runtime.hugepage_malloc_env(os.environ) is None:
+    pytest.skip('this machine would not re-execute (huge pages not in madvise mode, not '
+                'glibc >= 2.35, or the tunable or XOFTR_HUGEPAGE_MALLOC already set)')
+  code = ('import os, sys; print(os.getpid(), sys.argv[1:], flush=True); '
+          'from xoftr_jax import runtime; runtime.reexec_with_hugepage_malloc(); '
+          'print(os.getpid(), sys.argv[1:], os.environ["GLIBC_TUNABLES"])')
+  out = subprocess.run([sys.executable, '-c', code, 'a b', '--flag'], capture_output=True,
+                       text=True, check=True).stdout.splitlines()
+  # Once before and once after the re-execution, which happens once (no loop).
+  assert len(out) == 3, out
+  pid = out[0].split()[0]
+  assert out[0] == f"{pid} ['a b', '--flag']"
+  assert out[1] == out[0]                       # the same process, the same arguments
+  assert out[2] == f"{pid} ['a b', '--flag'] {runtime.HUGEPAGE_TUNABLE}"
