@@ -13,7 +13,9 @@ GLIBC = (2, 36)
 def test_hugepage_env_is_added_only_where_it_changes_something():
   env = runtime.hugepage_malloc_env({'PATH': '/bin'}, 'madvise', GLIBC)
   assert env == {'PATH': '/bin', 'GLIBC_TUNABLES': runtime.HUGEPAGE_TUNABLE,
-                 runtime.HUGEPAGE_SWITCH: '1'}
+                 runtime._REEXECUTED: '1'}   # pylint: disable=protected-access
+  # Any other value of the user's switch leaves it on.
+  assert runtime.hugepage_malloc_env({runtime.HUGEPAGE_SWITCH: '1'}, 'madvise', GLIBC)
   # Other tunables are kept, the new one appended.
   env = runtime.hugepage_malloc_env({'GLIBC_TUNABLES': 'glibc.malloc.arena_max=2'}, 'madvise', GLIBC)
   assert env['GLIBC_TUNABLES'] == f'glibc.malloc.arena_max=2:{runtime.HUGEPAGE_TUNABLE}'
@@ -24,22 +26,45 @@ def test_hugepage_env_is_added_only_where_it_changes_something():
                                ({}, 'madvise', ()),        # not glibc (musl, macOS)
                                ({'GLIBC_TUNABLES': 'glibc.malloc.hugetlb=0'}, 'madvise', GLIBC),
                                ({runtime.HUGEPAGE_SWITCH: '0'}, 'madvise', GLIBC),   # opted out
-                               ({runtime.HUGEPAGE_SWITCH: '1'}, 'madvise', GLIBC)]:  # re-executed
+                               ({runtime._REEXECUTED: '1'}, 'madvise', GLIBC)]:  # pylint: disable=protected-access
     assert runtime.hugepage_malloc_env(environ, mode, glibc) is None, (environ, mode, glibc)
 
 
-def test_reexecution_keeps_the_process_and_its_command_line():
-  if runtime.hugepage_malloc_env(os.environ) is None:
-    pytest.skip('this machine would not re-execute (huge pages not in madvise mode, not '
-                'glibc >= 2.35, or the tunable or XOFTR_HUGEPAGE_MALLOC already set)')
-  code = ('import os, sys; print(os.getpid(), sys.argv[1:], flush=True); '
+REEXEC = ('import os, sys; print(os.getpid(), sys.argv[1:], flush=True); '
           'from xoftr_jax import runtime; runtime.reexec_with_hugepage_malloc(); '
-          'print(os.getpid(), sys.argv[1:], os.environ["GLIBC_TUNABLES"])')
-  out = subprocess.run([sys.executable, '-c', code, 'a b', '--flag'], capture_output=True,
+          'print(os.getpid(), sys.argv[1:], os.environ.get("GLIBC_TUNABLES"))')
+
+
+def _needs_reexecution():
+  env = runtime.hugepage_malloc_env(os.environ)
+  if env is None:
+    pytest.skip('this machine would not re-execute (huge pages not in madvise mode, not '
+                'glibc >= 2.35, or the tunable already set)')
+  return env
+
+
+def test_reexecution_keeps_the_process_and_its_command_line():
+  env = _needs_reexecution()
+  out = subprocess.run([sys.executable, '-c', REEXEC, 'a b', '--flag'], capture_output=True,
                        text=True, check=True).stdout.splitlines()
   # Once before and once after the re-execution, which happens once (no loop).
   assert len(out) == 3, out
   pid = out[0].split()[0]
   assert out[0] == f"{pid} ['a b', '--flag']"
   assert out[1] == out[0]                       # the same process, the same arguments
-  assert out[2] == f"{pid} ['a b', '--flag'] {runtime.HUGEPAGE_TUNABLE}"
+  assert out[2] == f"{pid} ['a b', '--flag'] {env['GLIBC_TUNABLES']}"
+
+
+def test_no_reexecution_where_the_command_cannot_run_again(tmp_path):
+  """The program read from stdin is gone once read, an interactive session would lose
+  its state, and a debugger or profiler would see the program start twice."""
+  _needs_reexecution()
+  script = tmp_path / 'script.py'
+  script.write_text(REEXEC)
+  for cmd, stdin in [([sys.executable, '-'], REEXEC),
+                     ([sys.executable, '-i', str(script)], ''),
+                     ([sys.executable, '-m', 'cProfile', str(script)], '')]:
+    out = subprocess.run(cmd, input=stdin, capture_output=True, text=True, check=True).stdout
+    lines = [l for l in out.splitlines() if l.split(' ')[0].isdigit()]
+    # Two lines, not three, and the environment as it was.
+    assert len(lines) == 2 and lines[1].endswith(f' {os.environ.get("GLIBC_TUNABLES")}'), (cmd, out)

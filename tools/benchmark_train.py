@@ -117,6 +117,7 @@ def _setup(args, name: str):
 def measure(args, name: str) -> dict:
   import jax
   from xoftr_jax import training
+  jax.config.update('jax_enable_compilation_cache', False)   # compiles, not cache reads
   config, net, tx, state, batch = _setup(args, name)
   step = jax.jit(training.make_train_step(config, net, tx), donate_argnums=0)
   t0 = time.perf_counter()
@@ -371,6 +372,17 @@ def main(argv=None) -> int:
   parser.add_argument('--xla-one', nargs=2, help=argparse.SUPPRESS)   # internal: config first
   parser.add_argument('--worker', nargs=3, help=argparse.SUPPRESS)   # internal: kind job out
   args = parser.parse_args(argv)
+  if args.env and (args.official or args.xla):
+    parser.error('--env compares whole processes of the per-config benchmark, not with '
+                 '--official or --xla (set the environment of the whole command for those)')
+  try:
+    envs = [_parse_env(e) for e in args.env] if args.env else [('', {})]
+  except ValueError as e:
+    parser.error(str(e))
+  if len({label for label, _ in envs}) < len(envs):
+    parser.error('--env: two environments with the same name')
+  if args.rounds < 1:
+    parser.error('--rounds must be at least 1')
   if args.worker:
     return worker_main(*args.worker)
   if args.official:
@@ -383,10 +395,6 @@ def main(argv=None) -> int:
   if args.one:
     print(json.dumps(measure(args, args.one)))
     return 0
-  try:
-    envs = [_parse_env(e) for e in args.env] if args.env else [('', {})]
-  except ValueError as e:
-    parser.error(str(e))
   rows = []
   for name in args.configs:
     cmd = [sys.executable, __file__, '--one', name, '--size', str(args.size), '--batch',
@@ -415,13 +423,18 @@ def main(argv=None) -> int:
 
 
 def _parse_env(spec: str) -> tuple:
-  """'NAME:VAR=VALUE,VAR=VALUE' -> (NAME, {VAR: VALUE})."""
+  """'NAME:VAR=VALUE,VAR=VALUE' -> (NAME, {VAR: VALUE}); a value may hold ':' and '=',
+  not ','."""
   name, sep, assignments = spec.partition(':')
-  env = dict(a.split('=', 1) for a in assignments.split(',') if a) if sep else {}
-  if not sep or not name or any('=' not in a for a in assignments.split(',') if a):
-    raise ValueError(f'--env {spec!r}: expected NAME:VAR=VALUE[,VAR=VALUE]')
-  return name, env
+  pairs = [a.partition('=') for a in assignments.split(',')] if sep else []
+  if (not name or '=' in name or not pairs
+      or any(not var.strip() or not eq for var, eq, _ in pairs)):
+    raise ValueError(f'--env {spec!r}: expected NAME:VAR=VALUE[,VAR=VALUE] (a value cannot '
+                     'hold a comma)')
+  return name, {var: value for var, _, value in pairs}
 
 
 if __name__ == '__main__':
+  from xoftr_jax import runtime   # noqa: E402  (as train.py runs: huge pages for the heap)
+  runtime.reexec_with_hugepage_malloc()
   sys.exit(main())

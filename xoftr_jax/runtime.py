@@ -59,9 +59,11 @@ def release_compile_memory() -> None:
 # 4-KiB pages. The tunable has glibc ask for transparent huge pages (madvise) on
 # its mmaps: measured on the MIM fixture's update step (2.4 GB of temporaries,
 # 2-core CPU, 4 runs each), 690k page faults and 1.4 s of system time per step
-# fall to ~5k and 0.17 s, and the step takes 0.53x the wall time; same peak RSS.
+# fall to ~5k and 0.17 s, and the step takes 0.55x the wall time; same peak RSS
+# (docs/performance.md).
 HUGEPAGE_TUNABLE = 'glibc.malloc.hugetlb=1'
-HUGEPAGE_SWITCH = 'XOFTR_HUGEPAGE_MALLOC'     # '0': never re-execute; set to '1' by the re-execution
+HUGEPAGE_SWITCH = 'XOFTR_HUGEPAGE_MALLOC'     # '0': never re-execute
+_REEXECUTED = '_XOFTR_HUGEPAGE_REEXECUTED'    # set in the re-executed process (and its children)
 _THP_MODE = '/sys/kernel/mm/transparent_hugepage/enabled'
 
 
@@ -78,7 +80,7 @@ def _thp_mode() -> str:
 def _glibc_version() -> tuple:
   try:
     found = re.fullmatch(r'glibc (\d+)\.(\d+).*', os.confstr('CS_GNU_LIBC_VERSION') or '')
-  except (ValueError, OSError):   # not glibc, or no confstr
+  except (ValueError, OSError, AttributeError):   # not glibc, or no confstr (Windows)
     return ()
   return tuple(map(int, found.groups())) if found else ()
 
@@ -88,28 +90,47 @@ def hugepage_malloc_env(environ: Mapping[str, str] = os.environ, thp_mode: Optio
   """The environment to run this process again with `HUGEPAGE_TUNABLE` added to
   GLIBC_TUNABLES; None where that would change nothing or is not wanted: not
   glibc >= 2.35 (the tunable's first release), a kernel whose huge pages are
-  'always' (already used) or 'never', the tunable already set, or
-  `XOFTR_HUGEPAGE_MALLOC` set (to '0' by a user; to '1' by a re-execution)."""
+  'always' (already used) or 'never', the tunable already set, `XOFTR_HUGEPAGE_MALLOC=0`,
+  or a process that is itself the re-execution (even if glibc dropped the tunable)."""
+  tunables = environ.get('GLIBC_TUNABLES', '')
+  if (environ.get(HUGEPAGE_SWITCH) == '0' or _REEXECUTED in environ
+      or 'glibc.malloc.hugetlb' in tunables):
+    return None
   thp_mode = _thp_mode() if thp_mode is None else thp_mode
   glibc = _glibc_version() if glibc is None else glibc
-  tunables = environ.get('GLIBC_TUNABLES', '')
-  if (HUGEPAGE_SWITCH in environ or 'glibc.malloc.hugetlb' in tunables or thp_mode != 'madvise'
-      or not glibc or glibc < (2, 35)):
+  if thp_mode != 'madvise' or not glibc or glibc < (2, 35):
     return None
   return dict(environ, GLIBC_TUNABLES=':'.join(filter(None, (tunables, HUGEPAGE_TUNABLE))),
-              **{HUGEPAGE_SWITCH: '1'})
+              **{_REEXECUTED: '1'})
+
+
+def _can_reexecute() -> bool:
+  """A command that can run again as it started: a script file, `-m` or `-c`; not an
+  interactive session (or `-i`), stdin as the program, or under a debugger or profiler."""
+  if not getattr(sys, 'orig_argv', None) or not sys.argv:
+    return False
+  if sys.flags.interactive or sys.flags.inspect or hasattr(sys, 'ps1'):
+    return False
+  if sys.gettrace() is not None or sys.getprofile() is not None:
+    return False
+  return sys.argv[0] == '-c' or os.path.isfile(sys.argv[0])
 
 
 def reexec_with_hugepage_malloc() -> None:
   """Runs this process's command again, at once, with `hugepage_malloc_env()` (nothing
-  to do where that is None). For command-line entry points only (train.py, the
-  `xoftr-jax` command, the tools run as scripts), before any work: the glibc
-  tunable is read at process start, so it cannot be turned on from inside."""
+  to do where that is None or the command cannot run again). For the command-line
+  entry points only (train.py, `python -m xoftr_jax[.tools.train]`, the `xoftr-jax`
+  command, tools/benchmark_train.py), before any work: the glibc tunable is read at
+  process start, so it cannot be turned on from inside. The process id, arguments
+  and open files stay; the program becomes `sys.executable`."""
   env = hugepage_malloc_env()
-  if env is None or not getattr(sys, 'orig_argv', None):
+  if env is None or not _can_reexecute():
     return
-  sys.stdout.flush()
-  sys.stderr.flush()
+  for stream in (sys.stdout, sys.stderr):
+    try:
+      stream.flush()
+    except (AttributeError, OSError, ValueError):   # closed, or None (started with >&-)
+      pass
   os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
 
 

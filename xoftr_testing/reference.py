@@ -466,7 +466,7 @@ class ProbeResult(NamedTuple):
 
 def make_probe(loss_fn):
   """`(params, batch_stats, batch, deltas, flips) -> ProbeResult` (jitted, compiled at
-  its first call), and `site_info`.
+  its first call: later calls keep its shapes and dtypes), and `site_info`.
 
   `loss_fn(params, batch_stats, batch) -> (loss, (terms, stats, aux))`.
   `site_info(params, batch_stats, batch)` -> ({site: ShapeDtypeStruct of the
