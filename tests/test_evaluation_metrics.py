@@ -48,10 +48,15 @@ def test_batched_epipolar_errors_match_official(ref):
   np.testing.assert_allclose(errs, ref['batched_epi_errs'], rtol=1e-3, atol=1e-9)
 
 
+# An angle from arccos near 0: a cosine 1 ulp below 1 (a dot product or norm summed in
+# another order, e.g. by another numpy build) is already sqrt(2 eps) rad = 1.2e-6 deg.
+ARCCOS_ATOL_DEG = 2 * np.rad2deg(np.sqrt(2 * np.finfo(np.float64).eps))
+
+
 def test_relative_pose_error_matches_official(ref):
   for r, t, t_err, r_err in zip(ref['rpe_R'], ref['rpe_t'], ref['rpe_t_err'], ref['rpe_R_err']):
     got_t, got_r = metrics.relative_pose_error(ref['T_0to1'], r, t)
-    np.testing.assert_allclose([got_t, got_r], [t_err, r_err], rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose([got_t, got_r], [t_err, r_err], rtol=1e-12, atol=ARCCOS_ATOL_DEG)
 
 
 @pytest.mark.parametrize('name,thresh', [('1p5', 1.5), ('0p5', 0.5)])

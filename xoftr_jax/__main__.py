@@ -2,4 +2,4 @@ import sys
 
 from xoftr_jax import cli
 
-sys.exit(cli.run())
+sys.exit(cli.console_main())

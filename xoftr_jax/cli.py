@@ -422,7 +422,7 @@ def run_tool(name: str, argv) -> int:
   return module.main(list(argv), prog=f'xoftr-jax {name}') or 0
 
 
-def run() -> int:
+def console_main() -> int:
   """The `xoftr-jax` command and `python -m xoftr_jax`: `main()` with huge pages for
   the heap (`runtime.reexec_with_hugepage_malloc`)."""
   runtime.reexec_with_hugepage_malloc()
