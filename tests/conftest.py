@@ -9,7 +9,13 @@ it short:
   summary line `XLA cache: ...` says how many programs it read back;
 * compiled models are shared through module- or session-scoped fixtures;
 * the few end-to-end runs (train.py, several processes) are marked `slow`:
-  `python -m pytest -q -m "not slow"` is the quick subset (CI runs them all).
+  `python -m pytest -q -m "not slow"` is the quick subset (CI runs them all);
+* XLA's LLVM back end runs unoptimised (FAST_COMPILE, below) unless XLA_FLAGS is set:
+  the same HLO programs, compiled about a quarter faster and run slower, which for
+  small test shapes is a net gain (CPU s of the parity and inference files 0.78x).
+  The parity tolerances hold at both levels; `.ci/run` also runs the two parity files
+  with `XLA_FLAGS=` (XLA's defaults, what users run), as `XLA_FLAGS= python -m pytest`
+  does for the whole suite.
 With `-q` pytest prints one dot per finished test. `XOFTR_TEST_PROFILE=1` adds a
 table of CPU time (user + sys of pytest and the subprocesses it waited for) and
 peak RSS per test file (pytest's own, and an upper bound on its largest subprocess's)
@@ -32,6 +38,8 @@ import pytest
 _OWN_CACHE = None
 if 'JAX_COMPILATION_CACHE_DIR' not in os.environ:
   _OWN_CACHE = os.environ['JAX_COMPILATION_CACHE_DIR'] = tempfile.mkdtemp(prefix='xoftr_xla_cache_')
+FAST_COMPILE = '--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true'
+os.environ.setdefault('XLA_FLAGS', FAST_COMPILE)
 # Cache every program, not only those that took over 1 s to compile (JAX's
 # default, which on a loaded machine would depend on the load).
 os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0')

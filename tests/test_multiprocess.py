@@ -11,8 +11,8 @@ Both finish, their processes agree on the loss, and both resume from the
 checkpoint they wrote (per-process iterator states, counts checked). A
 deadlock fails the test at its timeout instead of hanging CI.
 
-Kept small (64-px images, a 1-layer-pair transformer, 2 + 1 steps, XLA's
-cheapest CPU backend options: compile time dominates). Process 0 reads the
+Kept small (64-px images, a 1-layer-pair transformer, 2 + 1 steps, and the
+suite's XLA_FLAGS, conftest's FAST_COMPILE unless set: compile time dominates). Process 0 reads the
 compilation cache on resuming; process 1 compiles again: JAX writes process 0's
 programs only, and process 1's cache keys differ anyway (JAX_DEBUG_LOG_MODULES=
 jax._src.cache_key, session of 2026-12-15: the accelerator-config fingerprint, the
@@ -39,7 +39,6 @@ pytestmark = pytest.mark.slow   # 8 train.py processes: the quick subset (-m 'no
 
 # Per launch: a deadlock fails here instead of hanging CI (raise it on a loaded machine).
 TIMEOUT_S = int(os.environ.get('XOFTR_MULTIPROCESS_TIMEOUT_S', 420))
-FAST_COMPILE = '--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true'
 
 
 def _free_port() -> int:
@@ -66,7 +65,7 @@ def _start(flags, cache_dir, log_prefix):
   """Both processes of one run -> [Popen, Popen]; their output goes to `log_prefix`.{0,1}.log."""
   port = _free_port()
   env = dict(os.environ, JAX_PLATFORMS='cpu', JAX_COORDINATOR_ADDRESS=f'127.0.0.1:{port}',
-             JAX_NUM_PROCESSES='2', XLA_FLAGS=FAST_COMPILE, JAX_COMPILATION_CACHE_DIR=str(cache_dir),
+             JAX_NUM_PROCESSES='2', JAX_COMPILATION_CACHE_DIR=str(cache_dir),
              PYTHONUNBUFFERED='1')
   procs = []
   for i in range(2):

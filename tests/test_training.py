@@ -399,8 +399,9 @@ def test_bfloat16_steps_run_and_stay_close_to_float32(shipped_steps):
                 if a['num_sub_terms'] == b['num_sub_terms'] > 0]
   assert same_terms
   # Its kept distances (under 1e-4) are differences of keypoints tens of pixels from the
-  # origin: bfloat16 features move them by several percent (5-8% here at equal counts).
-  np.testing.assert_allclose(*zip(*same_terms), rtol=0.15)
+  # origin: bfloat16 features move them by several percent, 5-17% at equal counts
+  # depending on the codegen (17% with LLVM unoptimised, the suite's default).
+  np.testing.assert_allclose(*zip(*same_terms), rtol=0.25)
   assert rel(g16, g32) < 0.1
   assert rel(s16.batch_stats, s32.batch_stats) < 1e-4
   assert {x.dtype for x in jax.tree.leaves((s16.params, s16.batch_stats, s16.opt_state))
