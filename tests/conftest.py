@@ -11,8 +11,8 @@ it short:
 * the few end-to-end runs (train.py, several processes) are marked `slow`:
   `python -m pytest -q -m "not slow"` is the quick subset (CI runs them all);
 * XLA's LLVM back end runs unoptimised (FAST_COMPILE, below) unless XLA_FLAGS is set:
-  the same HLO programs, compiled about a quarter faster and run slower, which for
-  small test shapes is a net gain (CPU s of the parity and inference files 0.78x).
+  the same HLO programs, compiled faster and run slower, a net gain at test shapes
+  (the whole suite, idle, fresh clone: 0.73x the wall time, 0.67x the CPU time; README).
   The parity tolerances hold at both levels; `.ci/run` also runs the two parity files
   with `XLA_FLAGS=` (XLA's defaults, what users run), as `XLA_FLAGS= python -m pytest`
   does for the whole suite.
