@@ -13,9 +13,10 @@ it short:
 * XLA's LLVM back end runs unoptimised (FAST_COMPILE, below) unless XLA_FLAGS is set:
   the same HLO programs, compiled faster and run slower, a net gain at test shapes
   (the whole suite, idle, fresh clone: 0.73x the wall time, 0.67x the CPU time; README).
-  The parity tolerances hold at both levels; `.ci/run` also runs the two parity files
-  with `XLA_FLAGS=` (XLA's defaults, what users run), as `XLA_FLAGS= python -m pytest`
-  does for the whole suite.
+  The parity checks compile their programs at XLA's default codegen all the same
+  (`parity_compiler_options`), what users run: unoptimised, a float32 gradient of the
+  MIM step was measured 1.6x its tolerance off on an AMD EPYC (0.16x at the defaults).
+  `XLA_FLAGS= python -m pytest` runs the whole suite at XLA's defaults.
 With `-q` pytest prints one dot per finished test. `XOFTR_TEST_PROFILE=1` adds a
 table of CPU time (user + sys of pytest and the subprocesses it waited for) and
 peak RSS per test file (pytest's own, and an upper bound on its largest subprocess's)
@@ -38,7 +39,11 @@ import pytest
 _OWN_CACHE = None
 if 'JAX_COMPILATION_CACHE_DIR' not in os.environ:
   _OWN_CACHE = os.environ['JAX_COMPILATION_CACHE_DIR'] = tempfile.mkdtemp(prefix='xoftr_xla_cache_')
-FAST_COMPILE = '--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true'
+# FAST_COMPILE's XLA debug options, and the values XLA gives them by default.
+_FAST_CODEGEN = {'xla_backend_optimization_level': 0, 'xla_llvm_disable_expensive_passes': True}
+XLA_DEFAULT_CODEGEN = {'xla_backend_optimization_level': 3, 'xla_llvm_disable_expensive_passes': False}
+FAST_COMPILE = ' '.join(f'--{k}={str(v).lower()}' for k, v in _FAST_CODEGEN.items())
+_OWN_FLAGS = 'XLA_FLAGS' not in os.environ
 os.environ.setdefault('XLA_FLAGS', FAST_COMPILE)
 # Cache every program, not only those that took over 1 s to compile (JAX's
 # default, which on a loaded machine would depend on the load).
@@ -72,6 +77,14 @@ def fixtures_dir() -> pathlib.Path:
 def data_dir() -> pathlib.Path:
   """`../shared/data`: real visible/thermal images (RoadScene, METU samples)."""
   return _require(DATA)
+
+
+@pytest.fixture(scope='session')
+def parity_compiler_options():
+  """XLA options for the parity checks' programs: XLA's default codegen, what users run,
+  where this file made the rest of the suite compile unoptimised (FAST_COMPILE); None
+  (the caller's XLA_FLAGS apply) where XLA_FLAGS was set."""
+  return dict(XLA_DEFAULT_CODEGEN) if _OWN_FLAGS else None
 
 
 @pytest.fixture(scope='module')

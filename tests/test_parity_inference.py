@@ -3,6 +3,8 @@
 All checks are computed once (module scope: one compile per fixture setting)
 by `xoftr_testing.reference`, the same code `tools/check_reference.py` runs; each
 test asserts one group of them.
+The checks' programs compile at XLA's default codegen, what users run, though the
+rest of the suite compiles unoptimised (conftest's `parity_compiler_options`).
 """
 import pytest
 
@@ -10,8 +12,9 @@ from xoftr_testing import reference
 
 
 @pytest.fixture(scope='module')
-def checks(fixtures_dir):
-  return {c.name: c for c in reference.inference_checks(fixtures_dir)}
+def checks(fixtures_dir, parity_compiler_options):
+  checks = reference.inference_checks(fixtures_dir, compiler_options=parity_compiler_options)
+  return {c.name: c for c in checks}
 
 
 def _assert_group(checks, prefix, names=None):

@@ -5,6 +5,8 @@ All checks are computed once (module scope: one compile per objective) by
 runs; each test asserts one group. Tolerances: losses 1e-4 relative, every
 gradient max|d| <= 1e-3 max|ref| + 1e-6, global gradient norm 1e-4 relative,
 running statistics 1e-5, discrete outputs identical (see `reference`).
+The checks' programs compile at XLA's default codegen, what users run, though the
+rest of the suite compiles unoptimised (conftest's `parity_compiler_options`).
 """
 import numpy as np
 import pytest
@@ -13,8 +15,9 @@ from xoftr_testing import reference
 
 
 @pytest.fixture(scope='module')
-def checks(fixtures_dir):
-  return {c.name: c for c in reference.training_checks(fixtures_dir)}
+def checks(fixtures_dir, parity_compiler_options):
+  checks = reference.training_checks(fixtures_dir, compiler_options=parity_compiler_options)
+  return {c.name: c for c in checks}
 
 
 def _assert_group(checks, prefix, names=None, min_count=1):

@@ -13,6 +13,14 @@ training section below). Used by the test suite and by
 
 Tolerances (the project's parity contract): features max|d| <= 1e-4 max|ref| +
 1e-5; keypoints 1e-3 px; confidences 1e-4; match sets and ids identical.
+
+`compiler_options` (XLA debug options for every program the checks compile,
+e.g. `{'xla_backend_optimization_level': 3}`; None: the process's XLA_FLAGS)
+lets a caller check parity at a codegen other than the process's: the test
+suite compiles the rest unoptimised but parity at XLA's defaults, what users
+run (an unoptimised MIM step's backbone weight gradient is measured 1.6x its
+tolerance from a float64 replay on an AMD EPYC, 0.16x at the defaults; the
+official float32 step is 0.14x).
 """
 from __future__ import annotations
 
@@ -83,8 +91,9 @@ def set_check(name, ours, ref) -> Check:
 class InferenceRunner:
   """The port with a fixture directory's config and weights; compiles once per setting."""
 
-  def __init__(self, fixture_dir):
+  def __init__(self, fixture_dir, compiler_options: dict | None = None):
     self.dir = pathlib.Path(fixture_dir)
+    self.compiler_options = compiler_options
     self.base = config_utils.from_official(json.loads((self.dir / 'default_config.json').read_text()))
     net = model_lib.build(self.base)
     self.variables = checkpoint.read_weights(self.dir / 'xoftr_random.ckpt',
@@ -127,7 +136,7 @@ class InferenceRunner:
         out, state = net.apply(v, a, b, m0, m1, max_matches=k, mutable=['intermediates'])
         inter = state['intermediates']
         return out, inter if capture is None else {name: inter[name] for name in capture}
-      self._program = (key, jax.jit(apply))
+      self._program = (key, jax.jit(apply, compiler_options=self.compiler_options))
     to_nhwc = lambda x: jnp.asarray(np.asarray(x, np.float32).transpose(0, 2, 3, 1))
     m0 = None if mask0 is None else jnp.asarray(mask0)
     m1 = None if mask1 is None else jnp.asarray(mask1)
@@ -277,12 +286,14 @@ _CHECKS = {'infer_same_size.npz': _same_size_checks, 'infer_diff_size.npz': _dif
            'infer_batch_mask.npz': _batch_mask_checks, 'infer_zero_matches.npz': _zero_matches_checks}
 
 
-def inference_checks(fixture_dir, files=INFERENCE_FILES, runner: InferenceRunner | None = None):
-  """All inference parity checks for the fixture files present in `fixture_dir`."""
+def inference_checks(fixture_dir, files=INFERENCE_FILES, runner: InferenceRunner | None = None,
+                     compiler_options: dict | None = None):
+  """All inference parity checks for the fixture files present in `fixture_dir`
+  (`compiler_options`: see the module docstring; ignored with a `runner`)."""
   fixture_dir = pathlib.Path(fixture_dir)
   if not any((fixture_dir / name).exists() for name in files):
     return []
-  run = runner or InferenceRunner(fixture_dir)
+  run = runner or InferenceRunner(fixture_dir, compiler_options)
   checks = []
   for name in files:
     path = fixture_dir / name
@@ -464,9 +475,10 @@ class ProbeResult(NamedTuple):
   cot: dict
 
 
-def make_probe(loss_fn):
+def make_probe(loss_fn, compiler_options: dict | None = None):
   """`(params, batch_stats, batch, deltas, flips) -> ProbeResult` (jitted, compiled at
-  its first call: later calls keep its shapes and dtypes), and `site_info`.
+  its first call with `compiler_options`: later calls keep its shapes and dtypes), and
+  `site_info`.
 
   `loss_fn(params, batch_stats, batch) -> (loss, (terms, stats, aux))`.
   `site_info(params, batch_stats, batch)` -> ({site: ShapeDtypeStruct of the
@@ -490,7 +502,7 @@ def make_probe(loss_fn):
 
   def probe(*args):
     if not compiled:
-      compiled.append(step.lower(*args).compile())
+      compiled.append(step.lower(*args).compile(compiler_options))
       # The compile's freed heap would otherwise sit under the step's temporaries
       # (measured on the MIM fixture step: 3.72 GB peak without, 3.27 GB with).
       runtime.release_compile_memory()
@@ -621,7 +633,7 @@ def _fixture_config(fixture_dir):
   return config_utils.from_official(json.loads((fixture_dir / 'small_config.json').read_text()))
 
 
-def _train_step_checks(fixture_dir, z, ref_grads):
+def _train_step_checks(fixture_dir, z, ref_grads, compiler_options):
   tag = 'train'
   config = _fixture_config(fixture_dir)
   net = model_lib.build(config)
@@ -632,7 +644,7 @@ def _train_step_checks(fixture_dir, z, ref_grads):
   batch = objectives.select_arrays(batch, objectives.MATCHING_KEYS)
   injected = {k: jnp.asarray(z[k]) for k in objectives.INJECTABLE}
   loss_fn = lambda p, s, b: objectives.matching_loss(p, s, b, None, net, config, injected)
-  probe, site_info = make_probe(loss_fn)
+  probe, site_info = make_probe(loss_fn, compiler_options)
   (terms, grads, stats, aux, *_), flips, raw = reconcile_relu_kinks(
       probe, site_info, variables, batch, ref_grads)
   spv, out = aux['supervision'], aux['output']
@@ -680,7 +692,7 @@ def _train_step_checks(fixture_dir, z, ref_grads):
   return c + _gradient_checks(tag, grads, stats, z, ref_grads, flips, raw)
 
 
-def _pretrain_step_checks(fixture_dir, z, ref_grads):
+def _pretrain_step_checks(fixture_dir, z, ref_grads, compiler_options):
   tag = 'pretrain'
   config = _fixture_config(fixture_dir)
   net = mim.build(config)
@@ -690,7 +702,7 @@ def _pretrain_step_checks(fixture_dir, z, ref_grads):
            'mask0': z['mask0'], 'mask1': z['mask1']}
   batch = objectives.select_arrays(batch, objectives.PRETRAIN_KEYS)
   loss_fn = lambda p, s, b: objectives.pretrain_loss(p, s, b, net, config)
-  probe, site_info = make_probe(loss_fn)
+  probe, site_info = make_probe(loss_fn, compiler_options)
   (terms, grads, stats, aux, *_), flips, raw = reconcile_relu_kinks(
       probe, site_info, variables, batch, ref_grads)
   out = aux['output']
@@ -713,15 +725,16 @@ _TRAINING_CHECKS = {'train_step.npz': (_train_step_checks, 'train_step_grads.npz
                     'pretrain_step.npz': (_pretrain_step_checks, 'pretrain_step_grads.npz')}
 
 
-def training_checks(fixture_dir, files=TRAINING_FILES):
-  """The training and MIM step parity checks for the fixture files present."""
+def training_checks(fixture_dir, files=TRAINING_FILES, compiler_options: dict | None = None):
+  """The training and MIM step parity checks for the fixture files present
+  (`compiler_options`: see the module docstring)."""
   fixture_dir = pathlib.Path(fixture_dir)
   checks = []
   for name in files:
     fn, grads_name = _TRAINING_CHECKS[name]
     if (fixture_dir / name).exists():
       with np.load(fixture_dir / name) as z, np.load(fixture_dir / grads_name) as g:
-        checks += fn(fixture_dir, z, dict(g))
+        checks += fn(fixture_dir, z, dict(g), compiler_options)
       # What one step leaves (its programs, the freed compile heap) would sit under the
       # next step's compile: the matching step's ~1.7 GB under the MIM step's peak.
       gc.collect()
