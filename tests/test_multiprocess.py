@@ -1,15 +1,17 @@
 """train.py in 2 local processes: jax.distributed on 127.0.0.1, CPU (gloo), as the README documents.
 
-Two runs one after the other (2 processes at a time, which keeps the peak
+Three launches one after the other (2 processes at a time, which keeps the peak
 memory at two processes'), each 2 processes x 1 CPU device, global batch 2:
 * matching (`configs/cpu_smoke.py`) with validation and a best checkpoint
   (every process evaluates its share of the pairs and saves; the deadlock of
   #17 was process 0 saving alone);
 * MIM (`configs/cpu_smoke.py:pretrain`) with its reconstruction pictures (the
   picture forward runs on every process; process 0 reads its own examples).
-Both finish, their processes agree on the loss, and both resume from the
-checkpoint they wrote (per-process iterator states, counts checked). A
-deadlock fails the test at its timeout instead of hanging CI.
+Both finish and their processes agree on the loss; the matching run then resumes
+from the checkpoint it wrote (per-process iterator states, counts checked: the
+same code for either objective, so the MIM run is not resumed too, which would
+cost one more launch). A deadlock fails the test at its timeout instead of
+hanging CI.
 
 Kept small (64-px images, a 1-layer-pair transformer, 2 + 1 steps, and the
 suite's XLA_FLAGS, conftest's FAST_COMPILE unless set: compile time dominates). Process 0 reads the
@@ -35,7 +37,7 @@ import pytest
 
 from tests.test_training import REPO, write_pairs
 
-pytestmark = pytest.mark.slow   # 8 train.py processes: the quick subset (-m 'not slow') skips it
+pytestmark = pytest.mark.slow   # 6 train.py processes: the quick subset (-m 'not slow') skips it
 
 # Per launch: a deadlock fails here instead of hanging CI (raise it on a loaded machine).
 TIMEOUT_S = int(os.environ.get('XOFTR_MULTIPROCESS_TIMEOUT_S', 420))
@@ -126,9 +128,8 @@ def test_two_processes_train_validate_picture_and_resume(tmp_path):
             for name in configs}
   assert b'val/matches_0' in events['matching'] and b'train/mim_image0' in events['mim']
 
-  again = {name: _finish({name: _start(_flags(root, tmp_path / name, config, 3), cache,
-                                        tmp_path / f'{name}_resumed')})[name]
-           for name, config in configs.items()}
+  again = _finish({'matching': _start(_flags(root, tmp_path / 'matching', configs['matching'], 3),
+                                      cache, tmp_path / 'matching_resumed')})
   for name, (out0, out1) in again.items():
     assert 'resumed from step 2' in out0 and 'resumed from step 2' in out1, (name, out0[-2000:])
     a, b = _finished(out0), _finished(out1)
