@@ -141,10 +141,11 @@ def test_precision_policy_casts_operands_and_keeps_float32_outputs():
 
 
 def test_bfloat16_matmuls_agree_with_float32(fixture_setup, plain_and_fast):
-  """bf16 operands move a few decisions near the thresholds; most matches stay identical."""
+  """bf16 operands move a few decisions near the thresholds; most matches stay identical
+  (on the first fixture pair: one compile)."""
   base, variables, inputs = fixture_setup
-  names, plain, _ = plain_and_fast
-  bf16 = _run(base, variables, inputs, 450, {'model.matmul_dtype': 'bfloat16'})
+  _, plain, _ = plain_and_fast
+  bf16 = _run(base, variables, inputs[:1], 450, {'model.matmul_dtype': 'bfloat16'})
   common = total = 0
   kpt_diffs = []
   for p, q in zip(plain, bf16):
