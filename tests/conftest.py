@@ -18,7 +18,8 @@ it short:
   MIM step was measured 1.6x its tolerance off on an AMD EPYC (0.16x at the defaults).
   `XLA_FLAGS= python -m pytest` runs the whole suite at XLA's defaults.
 With `-q` pytest prints one dot per finished test. `XOFTR_TEST_PROFILE=1` adds a
-table of CPU time (user + sys of pytest and the subprocesses it waited for) and
+table of CPU time (user + sys of pytest and the subprocesses it waited for), of
+it pytest's own compile time (tracing, lowering, XLA; wall s), and
 peak RSS per test file (pytest's own, and an upper bound on its largest subprocess's)
 to the summary: the figures the README's Tests section gives. It resets the
 process's peak-RSS counter before each test, so a `/usr/bin/time` around such a
@@ -49,8 +50,12 @@ os.environ.setdefault('XLA_FLAGS', FAST_COMPILE)
 # default, which on a loaded machine would depend on the load).
 os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0')
 _CACHE_EVENTS = collections.Counter()
-_PROFILE = collections.defaultdict(lambda: [0.0, 0.0, 0.0, 0.0]) if os.environ.get(
-    'XOFTR_TEST_PROFILE') else None   # file -> [own CPU s, children CPU s, own peak MB, child peak MB]
+_PROFILE = collections.defaultdict(lambda: [0.0, 0.0, 0.0, 0.0, 0.0]) if os.environ.get(
+    'XOFTR_TEST_PROFILE') else None   # file -> [own CPU s, children CPU s, own peak MB, child peak MB,
+                                      #          pytest's XLA compile s]
+_COMPILE_EVENTS = ('/jax/core/compile/jaxpr_trace_duration',
+                   '/jax/core/compile/jaxpr_to_mlir_module_duration',
+                   '/jax/core/compile/backend_compile_duration')
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = pathlib.Path(os.environ.get('XOFTR_SHARED', REPO.parent / 'shared'))
@@ -121,17 +126,30 @@ def pytest_configure(config):
       lambda event, secs, **_: _CACHE_EVENTS.update({event: secs}))
 
 
-@pytest.fixture(autouse=True, scope='module')
 def _release_compiled_programs():
-  """After each module: drop its compiled programs and return the freed heap to the OS,
-  so that executables of earlier files do not add up (a later identical program is
-  read back from the persistent cache)."""
-  yield
+  """Drops this process's compiled programs and returns the freed heap to the OS (a
+  later identical program is read back from the persistent cache)."""
   import jax  # pylint: disable=import-outside-toplevel
   from xoftr_jax import runtime  # pylint: disable=import-outside-toplevel
   jax.clear_caches()
   gc.collect()
   runtime.release_compile_memory()
+
+
+@pytest.fixture(autouse=True, scope='module')
+def _release_after_each_module():
+  """So that the executables of earlier files do not add up."""
+  yield
+  _release_compiled_programs()
+
+
+@pytest.fixture(autouse=True)
+def _release_before_subprocess_runs(request):
+  """Before a `slow` test (train.py and other model processes): pytest's own compiled
+  programs and freed heap go first, so they do not sit beside the subprocess's
+  (test_training.py, session of 2026-12-22: pytest held 2.25 GB beside a 2 GB child)."""
+  if request.node.get_closest_marker('slow'):
+    _release_compiled_programs()
 
 
 def _usage():
@@ -158,11 +176,13 @@ def pytest_runtest_protocol(item, nextitem):
     return
   _peak_rss_mb(reset=True)
   own0, kids0, kids_peak0 = _usage()
+  compile0 = sum(_CACHE_EVENTS[e] for e in _COMPILE_EVENTS)
   yield
   own1, kids1, kids_peak1 = _usage()
   row = _PROFILE[item.nodeid.split('::')[0]]
   row[0] += own1 - own0
   row[1] += kids1 - kids0
+  row[4] += sum(_CACHE_EVENTS[e] for e in _COMPILE_EVENTS) - compile0
   row[2] = max(row[2], _peak_rss_mb())
   # RUSAGE_CHILDREN keeps the largest child so far; a forked child's count starts from the
   # parent's RSS at the fork, so this is an upper bound on the subprocess itself.
@@ -181,13 +201,17 @@ def pytest_terminal_summary(terminalreporter):
                               f'(their compilations had taken >= {compiled:.0f} s), '
                               f'{written} compiled and written')
   if _PROFILE:
-    terminalreporter.write_line('CPU s (all, of it subprocesses)  peak RSS MB (pytest, largest subprocess)  file')
-    for name, (own, kids, peak, kid_peak) in sorted(_PROFILE.items(), key=lambda kv: -sum(kv[1][:2])):
-      terminalreporter.write_line(f'{own + kids:8.1f} {kids:7.1f} {peak:6.0f} {kid_peak:6.0f}  {name}')
+    terminalreporter.write_line('CPU s (all, of it subprocesses)  pytest compile s  '
+                                'peak RSS MB (pytest, largest subprocess)  file')
+    for name, (own, kids, peak, kid_peak, comp) in sorted(_PROFILE.items(),
+                                                           key=lambda kv: -sum(kv[1][:2])):
+      terminalreporter.write_line(f'{own + kids:8.1f} {kids:7.1f} {comp:7.1f} {peak:6.0f} '
+                                  f'{kid_peak:6.0f}  {name}')
     own, kids, _ = _usage()
     terminalreporter.write_line(f'{own + kids:8.1f} CPU s for the whole session, collection included '
                                 f'({(own + kids) / 60:.1f} min); peak RSS of one process '
-                                f'{max(max(r[2], r[3]) for r in _PROFILE.values()):.0f} MB')
+                                f'{max(max(r[2], r[3]) for r in _PROFILE.values()):.0f} MB; '
+                                f'pytest compiled for {sum(r[4] for r in _PROFILE.values()):.0f} s')
 
 
 def pytest_unconfigure(config):
