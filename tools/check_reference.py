@@ -7,7 +7,11 @@ every size, threshold and count is read from its files. Runs the inference
 checks (`infer_*.npz`) and the training / MIM pretraining step checks
 (`train_step*.npz`, `pretrain_step*.npz`) of the files present; `--suite`
 selects one group. Prints one row per check (max abs error, max relative
-error, pass/fail) and exits 1 on any failure.
+error, pass/fail) and exits 1 on any failure. It compiles under the caller's
+XLA_FLAGS: run it at XLA's default codegen. Unoptimised
+(`--xla_backend_optimization_level=0`), one MIM-step gradient was measured
+1.6x its tolerance off on an AMD EPYC, where the defaults give 0.16x
+(xoftr_testing.reference).
 """
 import argparse
 import pathlib
