@@ -286,14 +286,13 @@ _CHECKS = {'infer_same_size.npz': _same_size_checks, 'infer_diff_size.npz': _dif
            'infer_batch_mask.npz': _batch_mask_checks, 'infer_zero_matches.npz': _zero_matches_checks}
 
 
-def inference_checks(fixture_dir, files=INFERENCE_FILES, runner: InferenceRunner | None = None,
-                     compiler_options: dict | None = None):
+def inference_checks(fixture_dir, files=INFERENCE_FILES, compiler_options: dict | None = None):
   """All inference parity checks for the fixture files present in `fixture_dir`
-  (`compiler_options`: see the module docstring; ignored with a `runner`)."""
+  (`compiler_options`: see the module docstring)."""
   fixture_dir = pathlib.Path(fixture_dir)
   if not any((fixture_dir / name).exists() for name in files):
     return []
-  run = runner or InferenceRunner(fixture_dir, compiler_options)
+  run = InferenceRunner(fixture_dir, compiler_options)
   checks = []
   for name in files:
     path = fixture_dir / name
