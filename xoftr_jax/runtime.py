@@ -40,6 +40,23 @@ def compiler_options(backend: Optional[str] = None) -> dict:
   return dict(_CPU_COMPILER_OPTIONS)
 
 
+# A program that runs once (the fresh initialisation of a training state: ~1,000 small
+# kernels, most of them threefry hashes, executed in milliseconds) gains nothing from
+# LLVM's optimisation pipeline, which on XLA:CPU costs ~1.7 CPU s per threefry kernel:
+# cpu_smoke's create_state compiled in 29 CPU s at the defaults and 10 CPU s with these
+# (AMD EPYC). The values stay the same but for 1-ulp differences in 75 of 503 arrays
+# (the truncated normals' erf_inv).
+_CPU_RUN_ONCE_OPTIONS = {'xla_backend_optimization_level': 0,
+                         'xla_llvm_disable_expensive_passes': True}
+
+
+def run_once_compiler_options(backend: Optional[str] = None) -> dict:
+  """XLA options for a program that runs once (e.g. a training state's initialisation):
+  no LLVM optimisation on CPU; empty elsewhere."""
+  import jax  # pylint: disable=import-outside-toplevel
+  return dict(_CPU_RUN_ONCE_OPTIONS) if (backend or jax.default_backend()) == 'cpu' else {}
+
+
 def release_compile_memory() -> None:
   """Returns heap memory freed after an XLA compilation to the OS (glibc `malloc_trim`).
 
