@@ -92,6 +92,13 @@ def parity_compiler_options():
   return dict(XLA_DEFAULT_CODEGEN) if _OWN_FLAGS else None
 
 
+@pytest.fixture(scope='session')
+def xla_default_codegen():
+  """The values of FAST_COMPILE's options in XLA's default DebugOptions, as written here
+  (test_runtime checks them against XLA's own)."""
+  return dict(XLA_DEFAULT_CODEGEN)
+
+
 @pytest.fixture(scope='module')
 def small_config():
   """configs/xoftr_small.py: the configuration of the training fixtures."""

@@ -1,4 +1,6 @@
-"""Process-level settings (`xoftr_jax.runtime`): huge pages for the heap of the entry points."""
+"""Process-level settings (`xoftr_jax.runtime`): huge pages for the heap of the entry points;
+the XLA codegen the parity checks compile with."""
+import json
 import os
 import subprocess
 import sys
@@ -68,3 +70,22 @@ def test_no_reexecution_where_the_command_cannot_run_again(tmp_path):
     lines = [l for l in out.splitlines() if l.split(' ')[0].isdigit()]
     # Two lines, not three, and the environment as it was.
     assert len(lines) == 2 and lines[1].endswith(f' {os.environ.get("GLIBC_TUNABLES")}'), (cmd, out)
+
+
+def test_the_parity_codegen_is_xla_default(xla_default_codegen):
+  """The parity checks compile with conftest's XLA_DEFAULT_CODEGEN while the rest of the
+  suite runs unoptimised: those values must be XLA's own defaults (a jax upgrade that
+  changed them would otherwise leave the parity checks on another codegen than users')."""
+  env = {k: v for k, v in os.environ.items() if k != 'XLA_FLAGS'}
+  code = ('import json; from jax._src.lib import _jax; '
+          'd = _jax.CompileOptions().executable_build_options.debug_options; '
+          f'print(json.dumps({{k: getattr(d, k) for k in {sorted(xla_default_codegen)!r}}}))')
+  out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True, text=True,
+                       check=True).stdout
+  assert json.loads(out) == xla_default_codegen
+
+
+def test_run_once_programs_skip_llvm_optimisation_on_cpu_only():
+  assert runtime.run_once_compiler_options('cpu') == {
+      'xla_backend_optimization_level': 0, 'xla_llvm_disable_expensive_passes': True}
+  assert runtime.run_once_compiler_options('gpu') == runtime.run_once_compiler_options('tpu') == {}
