@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from xoftr_jax import checkpoint, coarse_matching as cm, config_utils, layers, model as model_lib
+from xoftr_testing import programs
 
 FIXTURES = ('infer_same_size.npz', 'infer_diff_size.npz', 'infer_batch_mask.npz')
 
@@ -89,19 +90,27 @@ def fixture_setup(fixtures_dir):
   return base, variables, inputs
 
 
-def _run(base, variables, inputs, k, overrides):
-  net = model_lib.build(config_utils.apply_overrides(base, overrides))
-  fwd = jax.jit(lambda v, a, b, m0, m1: net.apply(v, a, b, m0, m1, max_matches=k))
-  return [jax.tree.map(np.asarray, fwd(variables, *x[1:])) for x in inputs]
+def _run(base, variables, inputs, k, settings: dict) -> dict:
+  """`{name: overrides}` -> `{name: [output per input]}`; the programs are compiled
+  two at a time (`xoftr_testing.programs.compile_all`)."""
+  lowered = {}
+  for name, overrides in settings.items():
+    net = model_lib.build(config_utils.apply_overrides(base, overrides))
+    fwd = jax.jit(lambda v, a, b, m0, m1, net=net: net.apply(v, a, b, m0, m1, max_matches=k))
+    lowered.update({(name, i): fwd.lower(variables, *x[1:]) for i, x in enumerate(inputs)})
+  compiled = programs.compile_all(lowered)
+  return {name: [jax.tree.map(np.asarray, compiled[name, i](variables, *x[1:]))
+                 for i, x in enumerate(inputs)] for name in settings}
 
 
 @pytest.fixture(scope='module')
 def plain_and_fast(fixture_setup):
   base, variables, inputs = fixture_setup
   # 450 slots, chunks of 96: the last chunk overlaps the one before it.
-  plain = _run(base, variables, inputs, 450, {'model.fine_chunk': 0, 'model.match_coarse.row_chunk': 0})
-  fast = _run(base, variables, inputs, 450, {'model.fine_chunk': 96, 'model.match_coarse.row_chunk': 100})
-  return [x[0] for x in inputs], plain, fast
+  out = _run(base, variables, inputs, 450, {
+      'plain': {'model.fine_chunk': 0, 'model.match_coarse.row_chunk': 0},
+      'fast': {'model.fine_chunk': 96, 'model.match_coarse.row_chunk': 100}})
+  return [x[0] for x in inputs], out['plain'], out['fast']
 
 
 def test_fast_paths_give_the_plain_matches(plain_and_fast):
@@ -145,7 +154,7 @@ def test_bfloat16_matmuls_agree_with_float32(fixture_setup, plain_and_fast):
   (on the first fixture pair: one compile)."""
   base, variables, inputs = fixture_setup
   _, plain, _ = plain_and_fast
-  bf16 = _run(base, variables, inputs[:1], 450, {'model.matmul_dtype': 'bfloat16'})
+  bf16 = _run(base, variables, inputs[:1], 450, {'bf16': {'model.matmul_dtype': 'bfloat16'}})['bf16']
   common = total = 0
   kpt_diffs = []
   for p, q in zip(plain, bf16):

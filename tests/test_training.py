@@ -12,6 +12,8 @@ import jax
 import numpy as np
 import pytest
 
+from xoftr_testing import programs
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
@@ -275,10 +277,11 @@ def test_iterator_state_is_per_process_and_checked():
   assert training.iterator_state_to_restore(old, 0) is old
 
 
-def test_training_precision_policy(pairs):
+def test_training_precision_policy(pairs, shipped_steps):
   """bfloat16 operands on GPU/TPU by default, float32 on CPU; parameters, BatchNorm
-  statistics and the optimiser state stay float32 under either."""
-  from xoftr_jax import data, optimizer, training
+  statistics and the optimiser state stay float32 under either (the bfloat16 update
+  step of `shipped_steps`)."""
+  from xoftr_jax import training
   config = smoke_config(pairs)
   assert config.train_precision.compute_dtype == 'auto'
   assert training.compute_dtype(config) == 'float32'                    # CPU
@@ -287,20 +290,12 @@ def test_training_precision_policy(pairs):
   config.train_precision.compute_dtype = 'float16'
   with pytest.raises(ValueError, match='compute_dtype'):
     training.compute_dtype(config)
-  config.train_precision.compute_dtype = 'bfloat16'
-  net, init = training.build_model(config)
-  tx, _ = optimizer.build_optimizer(config.optim, 2, 10)
-  state = jax.eval_shape(training.make_create_state(net, init, tx, 0))
-  batch = next(iter(data.build_train_loader(config.data.train, 2, process_index=0,
-                                            process_count=1, worker_count=0)))
-  batch = {k: jax.ShapeDtypeStruct(np.shape(batch[k]), np.asarray(batch[k]).dtype)
-           for k in training.batch_keys(config) if k in batch}
-  lowered = jax.jit(training.make_train_step(config, net, tx)).lower(state, batch)
+  lowered = shipped_steps['lowered']['bfloat16']
   ops = [line for line in lowered.as_text().splitlines()
          if 'stablehlo.convolution' in line or 'stablehlo.dot_general' in line]
   assert any('bf16' in line for line in ops if 'convolution' in line)
   assert any('bf16' in line for line in ops if 'dot_general' in line)
-  new_state, metrics = lowered.out_info
+  new_state, metrics, _ = lowered.out_info
   floats = [x.dtype for x in jax.tree.leaves((new_state.params, new_state.batch_stats,
                                               new_state.opt_state)) if x.dtype.kind == 'f']
   assert floats and set(floats) == {np.dtype('float32')}
@@ -321,9 +316,11 @@ STEP_COMPARED = {'model.match_coarse.thr': 1.0, 'loss.sub_weight': 1.0,
 @pytest.fixture(scope='module')
 def shipped_steps(pairs):
   """The shipped weights, three batches of 4, and three float32 update steps (the step
-  returns its gradients; jitted once on a 1-device mesh, STEP_COMPARED): the bfloat16
-  test's reference and, its first step, the 1-device side of the 4-device test (one
-  compile for both). `jit_step(dtype)` and `run(step)` give the same for another dtype."""
+  returns its gradients; on a 1-device mesh, STEP_COMPARED): the bfloat16 test's
+  reference and, its first step, the 1-device side of the 4-device test. The float32
+  and bfloat16 steps are lowered and compiled here; `run('bfloat16')` gives
+  the bfloat16 steps, `lowered[dtype]` the programs (the precision-policy test reads
+  the bfloat16 one)."""
   import jax.numpy as jnp
   from xoftr_jax import checkpoint, data, distributed, model as model_lib, objectives, optimizer
   from xoftr_jax import pretrained, training
@@ -339,26 +336,31 @@ def shipped_steps(pairs):
   batches = [objectives.select_arrays(next(loader), training.batch_keys(config)) for _ in range(3)]
   mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ('data',))
 
-  def jit_step(dtype):
+  rep = distributed.replicated(mesh)
+  placed = jax.device_put(start, rep)
+  lowered = {}
+  for dtype in ('float32', 'bfloat16'):
     cfg = config.copy_and_resolve_references()
     cfg.train_precision.compute_dtype = dtype
-    rep = distributed.replicated(mesh)
-    return jax.jit(training.make_train_step(cfg, net, tx, return_grads=True),
-                   in_shardings=(rep, distributed.data_sharding(mesh)))
+    lowered[dtype] = jax.jit(training.make_train_step(cfg, net, tx, return_grads=True),
+                             in_shardings=(rep, distributed.data_sharding(mesh))).lower(
+                                 placed, distributed.global_batch(batches[0], mesh))
+  # One at a time: two update steps compiling at once took pytest to 4.1 GB (2.2 alone).
+  steps = programs.compile_all(lowered, workers=1)
 
-  def run(step, n=3):
+  def run(dtype, n=3):
     """`n` steps from the start -> (per-step loss terms, first gradients, state, first
     update's new state), all on the host."""
-    state, losses, first = jax.device_put(start, distributed.replicated(mesh)), [], None
+    state, losses, first = placed, [], None
     for batch in batches[:n]:
-      state, metrics, grads = step(state, distributed.global_batch(batch, mesh))
+      state, metrics, grads = steps[dtype](state, distributed.global_batch(batch, mesh))
       losses.append({k: float(metrics[k]) for k in ('loss', 'loss_c', 'loss_f', 'loss_sub',
                                                     'num_sub_terms')})
       first = (grads, state) if first is None else first
     return losses, jax.device_get(first[0]), jax.device_get(state), jax.device_get(first[1])
 
-  f32 = run(jit_step('float32'))
-  return dict(start=jax.device_get(start), batches=batches, f32=f32, jit_step=jit_step, run=run)
+  return dict(start=jax.device_get(start), batches=batches, f32=run('float32'), run=run,
+              lowered=lowered)
 
 
 def _flat(tree) -> np.ndarray:
@@ -387,7 +389,7 @@ def test_bfloat16_steps_run_and_stay_close_to_float32(shipped_steps):
   the state stays float32. The sub-pixel loss is compared where both runs keep the same
   number of terms."""
   l32, g32, s32, _ = shipped_steps['f32']
-  l16, g16, s16, _ = shipped_steps['run'](shipped_steps['jit_step']('bfloat16'))
+  l16, g16, s16, _ = shipped_steps['run']('bfloat16')
   rel = _relative_l2
   print(f'bf16 vs fp32: losses {l16} vs {l32}; first gradients {rel(g16, g32):.3g}, '
         f'BatchNorm statistics after 3 steps {rel(s16.batch_stats, s32.batch_stats):.3g} '
