@@ -116,13 +116,14 @@ def _setup(args, name: str):
 
 def measure(args, name: str) -> dict:
   import jax
-  from xoftr_jax import training
+  from xoftr_jax import runtime, training
   jax.config.update('jax_enable_compilation_cache', False)   # compiles, not cache reads
   config, net, tx, state, batch = _setup(args, name)
   step = jax.jit(training.make_train_step(config, net, tx), donate_argnums=0)
   t0 = time.perf_counter()
-  compiled = step.lower(state, batch).compile()
+  compiled = step.lower(state, batch).compile(runtime.compiler_options())   # as train.py
   compile_s = time.perf_counter() - t0
+  runtime.release_compile_memory()   # as train.py does before its first step
   state, m = compiled(state, batch)
   jax.block_until_ready(m)
   times = []
@@ -256,7 +257,7 @@ def jax_train_worker(job: dict):
   import jax
   import jax.numpy as jnp
   from xoftr_jax import checkpoint, config_utils, mim, model as model_lib, objectives, optimizer
-  from xoftr_jax import training
+  from xoftr_jax import runtime, training
   from xoftr_jax.configs import training_common
   official, weights, arrays = _fixture(job)
   objective = job['objective']
@@ -276,8 +277,9 @@ def jax_train_worker(job: dict):
   rss_loaded = compare_torch._status_mib('VmRSS')
   t0 = time.perf_counter()
   compiled = jax.jit(training.make_train_step(config, net, tx), donate_argnums=0).lower(
-      state, batch).compile()
+      state, batch).compile(runtime.compiler_options())   # as train.py
   compile_s = time.perf_counter() - t0
+  runtime.release_compile_memory()   # as train.py does before its first step
   held = [state]
 
   def step():
