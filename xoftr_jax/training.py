@@ -346,7 +346,8 @@ class Evaluator:
     wanted = max(1, min(config.eval.batch_size, self.num_local))
     self.batch_size = -(-wanted // len(devices)) * len(devices)
     self.bucket = config.eval.bucket  # a multiple of the coarse stride (config_utils.validate)
-    self.forward = jax.jit(lambda variables, inputs: net.apply(variables, **inputs))
+    self.forward = jax.jit(lambda variables, inputs: net.apply(variables, **inputs),
+                           compiler_options=runtime.compiler_options())
 
   def _pair_error(self, example, k0, k1) -> float:
     config = self.config
@@ -594,7 +595,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
   where = lambda: f'(step {latest.latest_step()}) is kept in {workdir / "checkpoints"}'
   local, batch = next_batch()
   t0 = time.perf_counter()
-  compiled_step = train_step.lower(state, batch).compile()
+  # The model's XLA:CPU options (Eigen convolutions; runtime.compiler_options), as inference
+  # uses them: 0.89x the matching step's time, 0.94x the MIM step's (docs/performance.md).
+  compiled_step = train_step.lower(state, batch).compile(runtime.compiler_options())
   compile_seconds = time.perf_counter() - t0
   runtime.release_compile_memory()   # the compile's freed heap, before the step's temporaries
   tqdm.tqdm.write(f'compiled the update step in {compile_seconds:.1f} s')
