@@ -75,7 +75,9 @@ def test_no_reexecution_where_the_command_cannot_run_again(tmp_path):
 def test_the_parity_codegen_is_xla_default(xla_default_codegen):
   """The parity checks compile with conftest's XLA_DEFAULT_CODEGEN while the rest of the
   suite runs unoptimised: those values must be XLA's own defaults (a jax upgrade that
-  changed them would otherwise leave the parity checks on another codegen than users')."""
+  changed them would otherwise leave the parity checks on another LLVM codegen than
+  users'). The convolution library is another matter: the checks run XLA's default
+  (YNNPACK), the API and training `runtime.compiler_options()` (Eigen)."""
   env = {k: v for k, v in os.environ.items() if k != 'XLA_FLAGS'}
   code = ('import json; from jax._src.lib import _jax; '
           'd = _jax.CompileOptions().executable_build_options.debug_options; '

@@ -1,8 +1,9 @@
 """Process-level settings for running the model: XLA:CPU compiler options, heap trimming,
 huge pages for the heap, and resetting the peak-RSS meter.
 
-Nothing here changes the model's numbers; it only concerns how the jitted
-program is compiled and how the process uses memory. JAX is imported only
+Nothing here changes the model's mathematics: the compiler options change which
+kernels compute it (convolutions, LLVM optimisation), hence float rounding only, and
+the rest concerns how the process uses memory. JAX is imported only
 where needed, so the benchmarks' PyTorch workers can use `reset_peak_rss`
 without loading it.
 """
