@@ -43,6 +43,8 @@ if 'JAX_COMPILATION_CACHE_DIR' not in os.environ:
 # FAST_COMPILE's XLA debug options, and the values XLA gives them by default.
 _FAST_CODEGEN = {'xla_backend_optimization_level': 0, 'xla_llvm_disable_expensive_passes': True}
 XLA_DEFAULT_CODEGEN = {'xla_backend_optimization_level': 3, 'xla_llvm_disable_expensive_passes': False}
+# Every option FAST_COMPILE changes is reset for the parity checks (test_runtime checks the values).
+assert set(_FAST_CODEGEN) == set(XLA_DEFAULT_CODEGEN), 'FAST_COMPILE and XLA_DEFAULT_CODEGEN name other options'
 FAST_COMPILE = ' '.join(f'--{k}={str(v).lower()}' for k, v in _FAST_CODEGEN.items())
 _OWN_FLAGS = 'XLA_FLAGS' not in os.environ
 os.environ.setdefault('XLA_FLAGS', FAST_COMPILE)

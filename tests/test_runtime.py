@@ -83,7 +83,7 @@ def test_the_parity_codegen_is_xla_default(xla_default_codegen):
           'd = _jax.CompileOptions().executable_build_options.debug_options; '
           f'print(json.dumps({{k: getattr(d, k) for k in {sorted(xla_default_codegen)!r}}}))')
   out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True, text=True,
-                       check=True).stdout
+                       check=True, timeout=300).stdout
   assert json.loads(out) == xla_default_codegen
 
 
