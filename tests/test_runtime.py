@@ -88,6 +88,7 @@ def test_the_parity_codegen_is_xla_default(xla_default_codegen):
 
 
 def test_run_once_programs_skip_llvm_optimisation_on_cpu_only():
-  assert runtime.run_once_compiler_options('cpu') == {
+  assert runtime.compiler_options('cpu', runs_once=True) == {
       'xla_backend_optimization_level': 0, 'xla_llvm_disable_expensive_passes': True}
-  assert runtime.run_once_compiler_options('gpu') == runtime.run_once_compiler_options('tpu') == {}
+  assert runtime.compiler_options('gpu', runs_once=True) == {}
+  assert runtime.compiler_options('tpu', runs_once=True) == {}

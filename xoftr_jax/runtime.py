@@ -32,18 +32,9 @@ def _cpu_options_supported() -> bool:
   return True
 
 
-def compiler_options(backend: Optional[str] = None) -> dict:
-  """XLA options for `jax.jit(..., compiler_options=...)` of the model on `backend`
-  (default: JAX's default backend); empty where there is nothing to set."""
-  import jax  # pylint: disable=import-outside-toplevel
-  if (backend or jax.default_backend()) != 'cpu' or not _cpu_options_supported():
-    return {}
-  return dict(_CPU_COMPILER_OPTIONS)
-
-
 # A program that runs once (the fresh initialisation of a training state: ~1,000 small
 # kernels, most of them threefry hashes, executed in milliseconds) gains nothing from
-# LLVM's optimisation pipeline, which on XLA:CPU costs ~1.7 CPU s per threefry kernel:
+# LLVM's optimisation pipeline, which is most of its compile time on XLA:CPU:
 # cpu_smoke's create_state compiled in 29 CPU s at the defaults and 10 CPU s with these
 # (AMD EPYC). The values stay the same but for 1-ulp differences in 75 of 503 arrays
 # (the truncated normals' erf_inv).
@@ -51,11 +42,16 @@ _CPU_RUN_ONCE_OPTIONS = {'xla_backend_optimization_level': 0,
                          'xla_llvm_disable_expensive_passes': True}
 
 
-def run_once_compiler_options(backend: Optional[str] = None) -> dict:
-  """XLA options for a program that runs once (e.g. a training state's initialisation):
-  no LLVM optimisation on CPU; empty elsewhere."""
+def compiler_options(backend: Optional[str] = None, runs_once: bool = False) -> dict:
+  """XLA options for `jax.jit(..., compiler_options=...)` of the model on `backend`
+  (default: JAX's default backend); `runs_once`: for a program that runs once (e.g. a
+  training state's initialisation), no LLVM optimisation. Empty off CPU."""
   import jax  # pylint: disable=import-outside-toplevel
-  return dict(_CPU_RUN_ONCE_OPTIONS) if (backend or jax.default_backend()) == 'cpu' else {}
+  if (backend or jax.default_backend()) != 'cpu':
+    return {}
+  if runs_once:
+    return dict(_CPU_RUN_ONCE_OPTIONS)
+  return dict(_CPU_COMPILER_OPTIONS) if _cpu_options_supported() else {}
 
 
 def release_compile_memory() -> None:

@@ -551,9 +551,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
     state = restored['state']
     iterator_state = iterator_state_to_restore(restored['data'], worker_count)
     tqdm.tqdm.write(f'resumed from step {start} in {workdir}')
-  else:   # runs once: compiled without LLVM's optimisations (runtime.run_once_compiler_options)
+  else:   # runs once: compiled without LLVM's optimisations
     state = jax.jit(create_state, out_shardings=shardings).lower().compile(
-        runtime.run_once_compiler_options())()
+        runtime.compiler_options(runs_once=True))()
     if config.init_from:
       state = place_initial_variables(config, state)
   if start >= total_steps:

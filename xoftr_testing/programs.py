@@ -8,8 +8,8 @@ Tracing and lowering stay in the calling thread (under its JAX contexts).
 import concurrent.futures
 
 
-def compile_all(lowered: dict, workers: int = 2, compiler_options: dict | None = None) -> dict:
+def compile_all(lowered: dict, workers: int = 2) -> dict:
   """`{name: jax Lowered}` -> `{name: Compiled}`, compiled `workers` at a time."""
   with concurrent.futures.ThreadPoolExecutor(workers) as pool:
-    futures = {name: pool.submit(low.compile, compiler_options) for name, low in lowered.items()}
+    futures = {name: pool.submit(low.compile) for name, low in lowered.items()}
     return {name: future.result() for name, future in futures.items()}
