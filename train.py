@@ -6,9 +6,10 @@ xoftr_jax.tools.train, has the flags and their documentation).
 """
 import sys
 
-from xoftr_jax import runtime
+from xoftr_jax import cli, runtime
 
 if __name__ == '__main__':
   runtime.reexec_with_hugepage_malloc()
+  cli.default_compilation_cache()   # a resumed run reads its update step back, not recompiles it
   from xoftr_jax.tools import train
   sys.exit(train.main(prog='python train.py'))

@@ -184,4 +184,5 @@ def main(argv=None, prog: str = 'xoftr-jax train') -> int:
 
 if __name__ == '__main__':
   runtime.reexec_with_hugepage_malloc()
+  cli.default_compilation_cache()
   sys.exit(main(prog='python -m xoftr_jax.tools.train'))

@@ -397,9 +397,10 @@ class _OneLineLog(logging.Formatter):
     return f"{'note' if record.levelno < logging.WARNING else 'warning'}: {record.getMessage()}"
 
 
-def _default_compilation_cache() -> None:
+def default_compilation_cache() -> None:
   """JAX's persistent compilation cache at ~/.cache/xoftr-jax/jax unless
-  JAX_COMPILATION_CACHE_DIR is set (empty: off). Before JAX is imported."""
+  JAX_COMPILATION_CACHE_DIR is set (empty: off). Before JAX is imported: the command
+  line and every way of starting train.py call it."""
   if 'JAX_COMPILATION_CACHE_DIR' not in os.environ:
     base = pathlib.Path(os.environ.get('XDG_CACHE_HOME') or pathlib.Path.home() / '.cache')
     os.environ['JAX_COMPILATION_CACHE_DIR'] = str(base / 'xoftr-jax' / 'jax')
@@ -431,9 +432,9 @@ def console_main() -> int:
 
 def main(argv=None) -> int:
   """The command line; `argv=None` (the console script) also turns on the persistent
-  compilation cache (`_default_compilation_cache`)."""
+  compilation cache (`default_compilation_cache`)."""
   if argv is None:
-    _default_compilation_cache()
+    default_compilation_cache()
   argv = sys.argv[1:] if argv is None else list(argv)
   if argv and argv[0] in TOOLS:
     return run_tool(argv[0], argv[1:])
