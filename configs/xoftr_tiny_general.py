@@ -27,11 +27,14 @@ Variants (`--config configs/xoftr_tiny_general.py:<variant>`, `VARIANTS`):
   displacement prior to unlearn;
 * mim: the same from the last step of the MIM pretraining run
   (configs/xoftr_tiny_mim.py, workdir `MIM_RUN`): the paper's ablation is
-  'mim' against 'scratch' at equal steps.
+  'mim' against 'scratch' at equal steps;
+* mim_zoom: the next phase of 'mim', from its step 4000 (`MIM_ARM`): more and
+  milder zooms, more negatives, a constant lr (3000 steps).
 
   python train.py --config configs/xoftr_tiny_general.py:scratch --workdir runs/general_scratch
   python train.py --config configs/xoftr_tiny_mim.py --workdir runs/mim_tiny
   python train.py --config configs/xoftr_tiny_general.py:mim --workdir runs/general_mim
+  python train.py --config configs/xoftr_tiny_general.py:mim_zoom --workdir runs/general_zoom
   python tools/convert_weights.py runs/general_scratch general.npz \\
       --set preprocess.pad_square=True --set model.match_coarse.border_rm=0 \\
       --set model.fine.thr=0.05
@@ -45,9 +48,14 @@ SIZE = xoftr_tiny_roadscene.SIZE
 _NO_ROTATION = dict(rotation_deg=(0.0, 0.0))
 
 
-def _geometry(paper: float, zoom: tuple[float, float]) -> dict:
-  """The mixture of homography families: `paper` is the weight of stage 1's family."""
+def _geometry(paper: float, zoom: tuple[float, float], mild_zoom: float = 0.0) -> dict:
+  """The mixture of homography families: `paper` is the weight of stage 1's family;
+  `mild_zoom` > 0 adds two families of that weight each: a 1.15-1.65x zoomed crop of
+  image0 and its inverse (a wider view), rotated up to 12 degrees, with little perspective.
+  Weights are relative (the sampler normalises them)."""
   rest = (1.0 - paper) / 0.8
+  mild = dict(log_scale=True, perspective=(-0.04, 0.04), rotation_deg=(-12.0, 12.0),
+              anchor0=(0.25, 0.75), anchor1=(0.3, 0.7))
   return {
       'identity': dict(weight=0.12 * rest, scale=(1.0, 1.0), perspective=(0.0, 0.0),
                        **_NO_ROTATION),
@@ -59,6 +67,9 @@ def _geometry(paper: float, zoom: tuple[float, float]) -> dict:
                    anchor0=(0.2, 0.8), anchor1=(0.3, 0.7)),
       'translation': dict(weight=0.18 * rest, scale=(0.9, 1.1), perspective=(-0.05, 0.05),
                           rotation_deg=(-8.0, 8.0), shift=(-0.3, 0.3)),
+      **({'zoom_in': dict(weight=mild_zoom, scale=(1.15, 1.65), **mild),
+          'zoom_out': dict(weight=mild_zoom, scale=(1 / 1.65, 1 / 1.15), **mild)}
+         if mild_zoom else {}),
   }
 
 
@@ -82,6 +93,15 @@ VARIANTS = {
 # The MIM arm of the paper's ablation: 'scratch' from the MIM run's last step.
 VARIANTS['mim'] = dict(VARIANTS['scratch'], init='mim')
 MIM_RUN = 'runs/mim_tiny'              # configs/xoftr_tiny_mim.py's workdir
+# The next phase of the 'mim' arm, from its step 4000 (docs/model_card.md: at 4800 the zoomed
+# view and the negatives were still at chance): milder zooms added (1.15-1.65x both ways, as much
+# again as the zoom family: the zoom share from 18% to 31%, the paper's family from 40% to 34%),
+# negatives 5% -> 12% with unmatched weight 2, and
+# a constant lr at the arm's lr at step 4000 (1/4 of its peak: 2.5e-4 at batch 4) after a
+# 100-step warm-up (the AdamW moments start again at zero).
+VARIANTS['mim_zoom'] = dict(VARIANTS['mim'], init='mim_arm', mild_zoom=0.09,
+                            negative_prob=0.12, unmatched_weight=2.0, canonical_lr=4e-3)
+MIM_ARM = 'training_state/general_mim'  # the 'mim' arm's kept checkpoint: its step 4000
 
 
 def get_config(variant: str = 'broad'):
@@ -89,7 +109,7 @@ def get_config(variant: str = 'broad'):
     raise ValueError(f'unknown variant {variant!r} of xoftr_tiny_general; '
                      f'choose one of {sorted(VARIANTS)}')
   v = VARIANTS[variant]
-  geometry = _geometry(v['paper'], v['zoom'])
+  geometry = _geometry(v['paper'], v['zoom'], v.get('mild_zoom', 0.0))
   augment = dict(geometry=geometry, photometric=True,
                  thermal_invert_prob=v['thermal_invert_prob'], negative_prob=v['negative_prob'])
   config = xoftr_tiny_roadscene.get_config()
@@ -106,11 +126,15 @@ def get_config(variant: str = 'broad'):
   elif v['init'] == 'mim':
     config.init_from = MIM_RUN
     config.init_dont_load = training_common.FROM_MIM_DONT_LOAD
+  elif v['init'] == 'mim_arm':
+    config.init_from = MIM_ARM
+    config.seed, config.total_steps = 2, 3000
+    optim.warmup_step, optim.milestones = 100, ()
   # 'scratch' and 'mim' keep stage 1's length, warm-up (150 steps) and milestones (18, 21, 42, 57),
   # epochs of 123 steps here: halve at steps 2214, 2583 and 5166.
 
   train = config.data.train
-  train.seed = 67
+  train.seed = 68 if v['init'] == 'mim_arm' else 67   # new draws, not the arm's first 3000 again
   train.sources.metu_thermal = data_presets.image_folder_source(
       f'{SHARED_DATA}/metu_vistir_samples', include='*/*/thermal/*')
   train.sources.metu_thermal.update(augment=None, name='metu_thermal', resize=SIZE)

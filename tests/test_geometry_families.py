@@ -178,7 +178,7 @@ def test_unmatched_loss_pushes_only_cells_without_correspondence():
   np.testing.assert_allclose(masked, expected, rtol=1e-5)
 
 
-@pytest.mark.parametrize('variant', ['broad', 'conservative', 'scratch', 'mim'])
+@pytest.mark.parametrize('variant', ['broad', 'conservative', 'scratch', 'mim', 'mim_zoom'])
 def test_general_config_builds_its_sources(data_dir, variant):
   """configs/xoftr_tiny_general.py: every family, augmentation and negative reaches the examples."""
   if not (data_dir / 'roadscene').exists():
@@ -193,7 +193,7 @@ def test_general_config_builds_its_sources(data_dir, variant):
   assert {s.name for s in source.sources} == {'metu_thermal', 'metu_vistir_samples', 'roadscene',
                                               'roadscene_pseudo'}
   first = source.sources[0]
-  assert len(first.families) == 6
+  assert len(first.families) == (8 if recipe.get('mild_zoom') else 6)
   assert first.pair_augment.negative_prob == recipe['negative_prob']
   assert first.pair_augment.photometric is not None
   assert config.loss.coarse_unmatched_weight == recipe['unmatched_weight']
