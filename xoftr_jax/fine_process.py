@@ -7,9 +7,12 @@ the transformer (`conv_merge`), crops a 3x3 window at 1/4 and a 5x5 window at
 cross attention between the two images' windows. Windows are independent, so
 the stage works on a flat list of M windows given by (b, i, j) ids.
 
-Speed-up (documented deviation in operation order, not in maths): the 1x1
+Speed-ups (documented deviations in operation order, not in maths): the 1x1
 `out_conv_m` / `out_conv_f` are applied to the gathered window tokens instead
-of the full maps (they are bias-free and linear, and zero padding stays zero).
+of the full maps (they are bias-free and linear, and zero padding stays zero);
+the window self-attentions compute only the window tokens' outputs (the official
+module also computes the context tokens', which are dropped); the attentions
+work head-first.
 """
 import flax.linen as nn
 import jax
@@ -59,21 +62,36 @@ class SwinPosEmbMLP(nn.Module):
     return x + dense(self.dim, 'pos_mlp_2')(pos)
 
 
+# The window attentions work head-first, `[M, heads, N, d]`: XLA:CPU's batched products
+# (YNNPACK) then read and write contiguous `[N, d]` blocks. With the heads inside (`[M, N,
+# heads, d]`, the official layout) the value product's strided output took ~4x as long, and the
+# window attentions were most of the fine stage's time (docs/performance.md).
+def _heads(t: jax.Array, h: int) -> jax.Array:
+  """`[M, N, h*d]` -> `[M, h, N, d]`."""
+  return jnp.swapaxes(t.reshape(*t.shape[:2], h, t.shape[-1] // h), 1, 2)
+
+
+def _merge_heads(t: jax.Array) -> jax.Array:
+  """`[M, h, N, d]` -> `[M, N, h*d]`."""
+  t = jnp.swapaxes(t, 1, 2)
+  return t.reshape(*t.shape[:2], -1)
+
+
 class VanillaAttention(nn.Module):
   dim: int
   num_heads: int
 
   @nn.compact
-  def __call__(self, x: jax.Array) -> jax.Array:
-    """Self attention over tokens `[M, N, C]`; kv_proj's output is (K | V)."""
-    m, n, _ = x.shape
+  def __call__(self, x: jax.Array, num_queries: int | None = None) -> jax.Array:
+    """Self attention over tokens `[M, N, C]` -> `[M, num_queries, C]`: the first
+    `num_queries` tokens (default all) attend to all N; kv_proj's output is (K | V)."""
     h, d = self.num_heads, self.dim // self.num_heads
-    kv = dense(2 * self.dim, 'kv_proj')(x).reshape(m, n, 2, h, d)
-    q = dense(self.dim, 'q_proj')(x).reshape(m, n, h, d)
-    attn = jnp.einsum('mlhd,mshd->mhls', q, kv[:, :, 0]) * d ** -0.5
-    attn = jax.nn.softmax(attn, axis=-1)
-    out = jnp.einsum('mhls,mshd->mlhd', attn, kv[:, :, 1]).reshape(m, n, self.dim)
-    return dense(self.dim, 'merge', use_bias=True)(out)
+    kv = dense(2 * self.dim, 'kv_proj')(x)
+    q = _heads(dense(self.dim, 'q_proj')(x[:, :num_queries]), h)
+    k, v = _heads(kv[..., :self.dim], h), _heads(kv[..., self.dim:], h)
+    attn = jax.nn.softmax(jnp.einsum('mhld,mhsd->mhls', q, k) * d ** -0.5, axis=-1)
+    return dense(self.dim, 'merge', use_bias=True)(_merge_heads(
+        jnp.einsum('mhls,mhsd->mhld', attn, v)))
 
 
 class CrossBidirectionalAttention(nn.Module):
@@ -90,15 +108,14 @@ class CrossBidirectionalAttention(nn.Module):
     """x0 `[M, L, C]`, x1 `[M, S, C]` -> messages of the same shapes."""
     h, d = self.num_heads, self.dim // self.num_heads
     qk_proj, v_proj = dense(self.dim, 'qk_proj'), dense(self.dim, 'v_proj')
-    split = lambda t: t.reshape(t.shape[0], t.shape[1], h, d)
-    qk0, qk1 = split(qk_proj(x0)), split(qk_proj(x1))
-    v0, v1 = split(v_proj(x0)), split(v_proj(x1))
+    qk0, qk1 = _heads(qk_proj(x0), h), _heads(qk_proj(x1), h)
+    v0, v1 = _heads(v_proj(x0), h), _heads(v_proj(x1), h)
     s = (d ** -0.5) ** 0.5
-    sim = jnp.einsum('mlhd,mshd->mhls', qk0 * s, qk1 * s)
+    sim = jnp.einsum('mhld,mhsd->mhls', qk0 * s, qk1 * s)
     attn01 = jax.nn.softmax(sim, axis=-1)
     attn10 = jax.nn.softmax(jnp.swapaxes(sim, -1, -2), axis=-1)
-    m0 = jnp.einsum('mhls,mshd->mlhd', attn01, v1).reshape(x0.shape)
-    m1 = jnp.einsum('mhsl,mlhd->mshd', attn10, v0).reshape(x1.shape)
+    m0 = _merge_heads(jnp.einsum('mhls,mhsd->mhld', attn01, v1))
+    m1 = _merge_heads(jnp.einsum('mhsl,mhld->mhsd', attn10, v0))
     merge = dense(self.dim, 'merge')
     return merge(m0), merge(m1)
 
@@ -111,17 +128,22 @@ class WindowSelfAttention(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array, x_pre: jax.Array) -> jax.Array:
-    """x `[M, ww, C]` attends jointly with context x_pre `[M, n, C]`; returns new x."""
+    """x `[M, ww, C]` attends jointly with context x_pre `[M, n, C]`; returns new x.
+
+    Speed-up (not in maths): the official module updates all ww + n tokens and
+    returns the context part too, which every caller drops; here only the ww
+    window tokens are queries and go through the MLP (the context still gives keys
+    and values). Every step is per token, so the window tokens' values are the same:
+    1/4 fewer rows in the 5 x 5 windows' attention and MLP (25 of 34 tokens)."""
     ww = x.shape[1]
     gamma = self.param('gamma', nn.initializers.ones, (self.dim,))
     x = SwinPosEmbMLP(self.dim, name='pos_embed')(x)
     if self.use_pre_pos_embed:
       x_pre = SwinPosEmbMLP(self.dim, name='pos_embed_pre')(x_pre)
     t = jnp.concatenate([x, x_pre], axis=1)
-    attn = VanillaAttention(self.dim, self.num_heads, name='attn')(layer_norm('norm2')(t))
+    attn = VanillaAttention(self.dim, self.num_heads, name='attn')(layer_norm('norm2')(t), ww)
     mlp = Mlp(self.dim * self.mlp_coef, self.dim, name='mlp')
-    t = t + gamma * layer_norm('norm1')(mlp(jnp.concatenate([t, attn], axis=-1)))
-    return t[:, :ww]
+    return x + gamma * layer_norm('norm1')(mlp(jnp.concatenate([x, attn], axis=-1)))
 
 
 class WindowCrossAttention(nn.Module):
