@@ -192,7 +192,8 @@ def make_mim_picture_forward(config, net, state_shardings, mesh):
             'shown': out.ids_image0 & out.valid}
 
   return jax.jit(forward, in_shardings=(state_shardings, distributed.data_sharding(mesh)),
-                 out_shardings=distributed.data_sharding(mesh))
+                 out_shardings=distributed.data_sharding(mesh),
+                 compiler_options=runtime.compiler_options())   # as the update step
 
 
 def _log_mim_picture(writer, out, target: np.ndarray, stride: int, step: int) -> None:
