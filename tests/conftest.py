@@ -88,10 +88,12 @@ def data_dir() -> pathlib.Path:
 
 @pytest.fixture(scope='session')
 def parity_compiler_options():
-  """XLA options for the parity checks' programs: XLA's default codegen, what users run,
-  where this file made the rest of the suite compile unoptimised (FAST_COMPILE); None
-  (the caller's XLA_FLAGS apply) where XLA_FLAGS was set."""
-  return dict(XLA_DEFAULT_CODEGEN) if _OWN_FLAGS else None
+  """XLA options for the parity checks' programs, what users run: the model's own
+  (`runtime.compiler_options`: on CPU, Eigen convolutions, as the API and training
+  compile), and XLA's default codegen where this file made the rest of the suite compile
+  unoptimised (FAST_COMPILE); where XLA_FLAGS was set, its codegen applies."""
+  from xoftr_jax import runtime  # pylint: disable=import-outside-toplevel
+  return dict(XLA_DEFAULT_CODEGEN if _OWN_FLAGS else {}, **runtime.compiler_options())
 
 
 @pytest.fixture(scope='session')

@@ -11,6 +11,7 @@ rest of the suite compiles unoptimised (conftest's `parity_compiler_options`).
 import numpy as np
 import pytest
 
+from xoftr_jax import runtime
 from xoftr_testing import reference
 
 
@@ -120,7 +121,8 @@ def test_check_reference_tool_runs_the_training_suite(tmp_path, monkeypatch, cap
   calls = []
 
   def fake(name, passed):
-    def checks(fixture_dir):
+    def checks(fixture_dir, compiler_options):
+      assert compiler_options == runtime.compiler_options()   # the program users run
       calls.append(name)
       return [reference.Check(f'{name}/x', 0.5, 0.5, passed)]
     return checks
