@@ -93,12 +93,13 @@ VARIANTS = {
 # The MIM arm of the paper's ablation: 'scratch' from the MIM run's last step.
 VARIANTS['mim'] = dict(VARIANTS['scratch'], init='mim')
 MIM_RUN = 'runs/mim_tiny'              # configs/xoftr_tiny_mim.py's workdir
-# The next phase of the 'mim' arm, from its step 4000 (docs/model_card.md: at 4800 the zoomed
-# view and the negatives were still at chance): milder zooms added (1.15-1.65x both ways, as much
-# again as the zoom family: the zoom share from 18% to 31%, the paper's family from 40% to 34%),
-# negatives 5% -> 12% with unmatched weight 2, and
-# a constant lr at the arm's lr at step 4000 (1/4 of its peak: 2.5e-4 at batch 4) after a
-# 100-step warm-up (the AdamW moments start again at zero).
+# The next phase of the 'mim' arm, from its step 4000, the one kept (docs/model_card.md: at
+# 4800, in a workdir since lost, the zoomed view and the negatives were still at chance):
+# milder zooms added (1.15-1.65x both ways, as much again as the zoom family: the zoom share
+# from 18% to 31%, the paper's family from 40% to 34%; validation draws from the same
+# mixture), negatives 5% -> 12% with unmatched weight 2, and a constant lr at the arm's lr at
+# step 4000 (1/4 of its peak: 2.5e-4 at batch 4) after a 100-step warm-up (the AdamW moments
+# start again at zero).
 VARIANTS['mim_zoom'] = dict(VARIANTS['mim'], init='mim_arm', mild_zoom=0.09,
                             negative_prob=0.12, unmatched_weight=2.0, canonical_lr=4e-3)
 MIM_ARM = 'training_state/general_mim'  # the 'mim' arm's kept checkpoint: its step 4000

@@ -1,9 +1,12 @@
 """The configs mirror the official ones key by key."""
 import json
+import pathlib
 
 import pytest
 
 from xoftr_jax import config_utils
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize('name, official', [('xoftr_default', 'default_config.json'),
@@ -146,3 +149,24 @@ def test_stored_configs_are_checked_key_by_key():
                           ([('model', {})], 'must be a mapping')):
     with pytest.raises(ValueError, match=message):
       config_utils.on_defaults(stored)
+
+
+def test_mim_zoom_recipe_starts_from_the_kept_step_4000():
+  """xoftr_tiny_general:mim_zoom: the mixture, schedule and starting point its model card
+  entry states (without ../shared: only the recipe)."""
+  from xoftr_jax import optimizer
+  from xoftr_jax.configs import xoftr_tiny_general
+  config = xoftr_tiny_general.get_config('mim_zoom')
+  families = config.data.train.sources.roadscene.geometry
+  total = sum(f['weight'] for f in families.values())
+  zoom = sum(families[k]['weight'] for k in ('zoom', 'zoom_in', 'zoom_out')) / total
+  assert abs(zoom - 0.305) < 0.005 and abs(families['centred']['weight'] / total - 0.339) < 0.005
+  lr = optimizer.true_learning_rate(config.optim, config.batch_size)
+  assert abs(lr - 2.5e-4) < 1e-9
+  schedule = optimizer.learning_rate_schedule(config.optim, lr, steps_per_epoch=123)
+  rates = [float(schedule(s)) for s in (100, 1000, 2999)]
+  assert max(rates) == min(rates) and abs(rates[0] - lr) < 0.01 * lr and float(schedule(0)) < lr
+  # init_from is the kept 'mim' arm: its only checkpoint must stay step 4000 (a later keep of
+  # general_mim would silently change this run's start).
+  kept = REPO / config.init_from / 'checkpoints'
+  assert sorted(p.name for p in kept.iterdir()) == ['4000']

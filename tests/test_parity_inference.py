@@ -3,8 +3,9 @@
 All checks are computed once (module scope: one compile per fixture setting)
 by `xoftr_testing.reference`, the same code `tools/check_reference.py` runs; each
 test asserts one group of them.
-The checks' programs compile at XLA's default codegen, what users run, though the
-rest of the suite compiles unoptimised (conftest's `parity_compiler_options`).
+The checks' programs compile as users' do: with the model's XLA options (Eigen
+convolutions, `runtime.compiler_options`) at XLA's default codegen, though the rest of the
+suite compiles unoptimised (conftest's `parity_compiler_options`).
 """
 import pytest
 

@@ -5,8 +5,9 @@ All checks are computed once (module scope: one compile per objective) by
 runs; each test asserts one group. Tolerances: losses 1e-4 relative, every
 gradient max|d| <= 1e-3 max|ref| + 1e-6, global gradient norm 1e-4 relative,
 running statistics 1e-5, discrete outputs identical (see `reference`).
-The checks' programs compile at XLA's default codegen, what users run, though the
-rest of the suite compiles unoptimised (conftest's `parity_compiler_options`).
+The checks' programs compile as users' do: with the model's XLA options (Eigen
+convolutions, `runtime.compiler_options`) at XLA's default codegen, though the rest of the
+suite compiles unoptimised (conftest's `parity_compiler_options`).
 """
 import numpy as np
 import pytest

@@ -601,7 +601,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
   compiled_step = train_step.lower(state, batch).compile(runtime.compiler_options())
   compile_seconds = time.perf_counter() - t0
   runtime.release_compile_memory()   # the compile's freed heap, before the step's temporaries
-  cache = jax.config.jax_compilation_cache_dir
+  # Only process 0's programs are written to the persistent cache (docs/training.md).
+  cache = jax.config.jax_compilation_cache_dir if first_process else ''
   tqdm.tqdm.write(f'compiled the update step in {compile_seconds:.1f} s'
                   + (f' (or read it back from the compilation cache {cache})' if cache else ''))
   distributed.barrier('compiled')   # the first step's collectives start together
