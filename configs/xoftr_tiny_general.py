@@ -30,18 +30,25 @@ Variants (`--config configs/xoftr_tiny_general.py:<variant>`, `VARIANTS`):
   'mim' against 'scratch' at equal steps;
 * mim_zoom: the next phase of 'mim', from its step 4000 (`MIM_ARM`): more and
   milder zooms, more negatives, a constant lr (3000 steps).
+* small_mim: the capacity arm: 'mim' with `configs/xoftr_small.py`'s widths (4.5x the
+  parameters) from the small MIM run (`configs/xoftr_tiny_mim.py:small`, workdir
+  `MIM_RUN_SMALL`): the same data, schedule and steps as 'mim', so the two arms differ
+  in width only (docs/model_card.md: the tiny arm's loss stopped falling and its zoomed
+  view stayed at chance under twice the zoom share).
 
   python train.py --config configs/xoftr_tiny_general.py:scratch --workdir runs/general_scratch
   python train.py --config configs/xoftr_tiny_mim.py --workdir runs/mim_tiny
   python train.py --config configs/xoftr_tiny_general.py:mim --workdir runs/general_mim
   python train.py --config configs/xoftr_tiny_general.py:mim_zoom --workdir runs/general_zoom
+  python train.py --config configs/xoftr_tiny_mim.py:small --workdir runs/mim_small
+  python train.py --config configs/xoftr_tiny_general.py:small_mim --workdir runs/general_small
   python tools/convert_weights.py runs/general_scratch general.npz \\
       --set preprocess.pad_square=True --set model.match_coarse.border_rm=0 \\
       --set model.fine.thr=0.05
 """
 import ml_collections
 
-from xoftr_jax.configs import data_presets, training_common, xoftr_tiny_roadscene
+from xoftr_jax.configs import data_presets, training_common, xoftr_small, xoftr_tiny_roadscene
 
 SHARED_DATA = xoftr_tiny_roadscene.SHARED_DATA
 SIZE = xoftr_tiny_roadscene.SIZE
@@ -103,6 +110,9 @@ MIM_RUN = 'runs/mim_tiny'              # configs/xoftr_tiny_mim.py's workdir
 VARIANTS['mim_zoom'] = dict(VARIANTS['mim'], init='mim_arm', mild_zoom=0.09,
                             negative_prob=0.12, unmatched_weight=2.0, canonical_lr=4e-3)
 MIM_ARM = 'training_state/general_mim'  # the 'mim' arm's kept checkpoint: its step 4000
+# The capacity arm: 'mim' at the small widths, from the small MIM run.
+VARIANTS['small_mim'] = dict(VARIANTS['mim'], model='small')
+MIM_RUN_SMALL = 'runs/mim_small'       # configs/xoftr_tiny_mim.py:small's workdir
 
 
 def get_config(variant: str = 'broad'):
@@ -114,6 +124,9 @@ def get_config(variant: str = 'broad'):
   augment = dict(geometry=geometry, photometric=True,
                  thermal_invert_prob=v['thermal_invert_prob'], negative_prob=v['negative_prob'])
   config = xoftr_tiny_roadscene.get_config()
+  small = v.get('model') == 'small'
+  if small:
+    xoftr_small.widen(config.model)
   config.seed = 1
   config.loss.coarse_unmatched_weight = v['unmatched_weight']
   optim = config.optim
@@ -125,7 +138,7 @@ def get_config(variant: str = 'broad'):
     optim.warmup_step = 100
     optim.milestones = (5, 8)          # epochs of 123 steps: halve at steps 615 and 984
   elif v['init'] == 'mim':
-    config.init_from = MIM_RUN
+    config.init_from = MIM_RUN_SMALL if small else MIM_RUN
     config.init_dont_load = training_common.FROM_MIM_DONT_LOAD
   elif v['init'] == 'mim_arm':
     config.init_from = MIM_ARM

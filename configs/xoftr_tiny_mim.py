@@ -1,4 +1,5 @@
-"""The paper's stage 1 for the tiny model: MIM pretraining on the RoadScene TRAIN pairs.
+"""The paper's stage 1 for the tiny model (and the wider small one): MIM pretraining on
+the RoadScene TRAIN pairs.
 
 Issue #14 asks whether masked image modeling helps the shipped weights, as the
 paper's ablation says it helps the official model. This is the pretraining
@@ -22,14 +23,26 @@ init_from is strict, the MIM-only variables are named by
   python train.py --config configs/xoftr_tiny_mim.py --workdir runs/mim_tiny
   python train.py --config configs/xoftr_tiny_general.py:mim --workdir runs/general_mim
   python train.py --config configs/xoftr_tiny_general.py:scratch --workdir runs/general_scratch
+
+Variant 'small' (`--config configs/xoftr_tiny_mim.py:small`, workdir `runs/mim_small`):
+the same recipe for `configs/xoftr_small.py`'s widths (4.5x the parameters), the start of
+the capacity arm (`xoftr_tiny_general.py:small_mim`).
 """
-from xoftr_jax.configs import data_presets, training_common, xoftr_tiny, xoftr_tiny_roadscene
+from xoftr_jax.configs import (data_presets, training_common, xoftr_small, xoftr_tiny,
+                               xoftr_tiny_roadscene)
 
 SIZE = xoftr_tiny_roadscene.SIZE
 
 
-def get_config():
+MODELS = ('tiny', 'small')
+
+
+def get_config(model: str = 'tiny'):
+  if model not in MODELS:
+    raise ValueError(f'unknown variant {model!r} of xoftr_tiny_mim; choose one of {MODELS}')
   config = xoftr_tiny.get_config()
+  if model == 'small':
+    xoftr_small.widen(config.model)
   training_common.add_training_fields(config, objective='pretrain')
   config.batch_size = 4
   config.total_steps = 2000

@@ -170,3 +170,31 @@ def test_mim_zoom_recipe_starts_from_the_kept_step_4000():
   # general_mim would silently change this run's start).
   kept = REPO / config.init_from / 'checkpoints'
   assert sorted(p.name for p in kept.iterdir()) == ['4000']
+
+
+def _flat(config, prefix=''):
+  out = {}
+  for key, value in config.items():
+    if hasattr(value, 'items'):
+      out.update(_flat(value, f'{prefix}{key}.'))
+    else:
+      out[prefix + key] = value
+  return out
+
+
+@pytest.mark.parametrize('small, tiny', [('xoftr_tiny_mim:small', 'xoftr_tiny_mim'),
+                                         ('xoftr_tiny_general:small_mim', 'xoftr_tiny_general:mim')])
+def test_small_arms_differ_from_the_tiny_ones_in_width_only(small, tiny):
+  """The capacity arm of issue #14: the small recipes are the tiny ones with xoftr_small's
+  model widths (and the small MIM run as the start), nothing else."""
+  a, b = _flat(config_utils.load_config(small)), _flat(config_utils.load_config(tiny))
+  differ = {k for k in a.keys() | b.keys() if a.get(k) != b.get(k)}
+  assert differ - {'init_from'} == {
+      'model.resnet.initial_dim', 'model.resnet.block_dims', 'model.coarse.d_model',
+      'model.coarse.d_ffn', 'model.coarse.nhead', 'model.coarse.layer_names',
+      'model.match_coarse.d_model', 'model.fine.nhead_fine_level'}
+  widths = _flat(config_utils.load_config('xoftr_small'))
+  assert all(a[k] == widths[k] for k in differ - {'init_from'})
+  assert config_utils.validate(config_utils.load_config(small))
+  if 'init_from' in differ:
+    assert a['init_from'] == 'runs/mim_small'
