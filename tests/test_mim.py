@@ -101,6 +101,64 @@ def test_pretrain_step_gradients_reach_mask_tokens(setup):
   assert np.isfinite(float(terms['grad_norm'])) and float(terms['grad_norm']) > 0
 
 
+def test_window_slots_sized_by_the_masks_change_nothing_but_their_number(setup):
+  """`masked_patches` (the data's bound) gives each pair 2 x masked_patches patches' slots
+  instead of one per cell: the same union windows in the same order, loss and gradients;
+  a mask with more masked patches than declared is counted in `windows_dropped`."""
+  variables, images, _, pad, _, _ = setup
+  config = xoftr_small.get_config()
+  config.model.pretrain_patch_size = PATCH
+  net = mim.build(config)
+  one_each = np.array([[[1, 0, 0, 0], [0, 1, 0, 0]],      # one masked patch per image
+                       [[0, 0, 1, 0], [0, 0, 0, 1]]], np.float32)
+
+  def loss_and_grads(masked_patches, mae):
+    batch = {'image0_norm': images[0], 'image1_norm': images[1], 'mae_mask0': mae[0],
+             'mae_mask1': mae[1], 'mask0': pad[0], 'mask1': pad[1]}
+    fn = jax.jit(jax.value_and_grad(lambda p, b: objectives.pretrain_loss(
+        p, variables['batch_stats'], b, net, config, masked_patches), has_aux=True))
+    (_, (terms, _, aux)), grads = fn(variables['params'], batch)
+    return jax.tree.map(np.asarray, (terms, aux['output'], grads)), fn
+
+  (t_all, out_all, g_all), _ = loss_and_grads(None, one_each)
+  (t_cut, out_cut, g_cut), fn = loss_and_grads(1, one_each)
+  assert out_all.pred0.shape[0] == 128 and out_cut.pred0.shape[0] == 64   # 2 x 2 of 4 patches
+  for field in ('b_ids', 'i_ids', 'ids_image0', 'ids_image1'):
+    np.testing.assert_array_equal(getattr(out_cut, field)[out_cut.valid],
+                                  getattr(out_all, field)[out_all.valid], err_msg=field)
+  np.testing.assert_allclose(out_cut.pred0[out_cut.valid], out_all.pred0[out_all.valid],
+                             rtol=1e-5, atol=1e-6)
+  assert int(t_cut['windows_dropped']) == int(t_all['windows_dropped']) == 0
+  for key in ('loss', 'loss0', 'loss1'):
+    np.testing.assert_allclose(t_cut[key], t_all[key], rtol=1e-5)
+  for a, b in zip(jax.tree.leaves(g_cut), jax.tree.leaves(g_all)):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7)
+  # Pair 0 with 3 masked patches in its union (48 cells) against 32 slots: 16 dropped.
+  over = one_each.copy()
+  over[1, 0, 3] = 1
+  batch = {'image0_norm': images[0], 'image1_norm': images[1], 'mae_mask0': over[0],
+           'mae_mask1': over[1], 'mask0': pad[0], 'mask1': pad[1]}
+  (_, (terms, _, _)), _ = fn(variables['params'], batch)
+  assert int(terms['windows_dropped']) == 16
+
+
+def test_masked_patch_bound_of_the_data_config_is_what_the_masks_mask():
+  from xoftr_jax.configs import xoftr_tiny_mim
+  from xoftr_jax.data import kaist, pipeline
+  train = xoftr_tiny_mim.get_config().data.train
+  source = train.sources.roadscene
+  rng = np.random.default_rng(0)
+  for size in (320, 256, 64):
+    num = (size // source.mim_patch_size) ** 2
+    counts = {int(kaist.mim_mask(size, source.mim_patch_size, source.mim_mask_ratio,
+                                 (0.0, 0.4, 0.0, 0.0), rng).sum()) for _ in range(20)}
+    assert counts == {pipeline.mim_masked_patches(train, num)}, size
+  # 320 px, 10 x 10 patches of 32 px: 30 masked, so 60 of 100 patches' cells per pair.
+  assert pipeline.mim_masked_patches(train, 100) == 30
+  train.sources.roadscene.mim_patch_size = 0      # no MIM source: no bound
+  assert pipeline.mim_masked_patches(train, 100) == 100
+
+
 def test_official_pretrain_checkpoint_loads_and_round_trips(fixtures_dir):
   config = xoftr_small.get_config()
   net = mim.build(config)

@@ -222,6 +222,18 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monk
   assert not list((tmp_path / 'deferred' / 'checkpoints').iterdir())
 
 
+def test_dropped_mim_windows_stop_training_with_the_step_named():
+  """A MIM step whose masks masked more than the data config declares (its windows did not
+  all get a slot) stops the run when its metrics are read, naming the step."""
+  from xoftr_jax import training
+  pending = training._PendingMetrics()
+  for step, dropped in ((7, 0), (8, 3)):
+    pending.add(step, {'loss': np.float32(1.0), 'grad_norm': np.float32(2.0),
+                       'windows_dropped': np.int32(dropped)})
+  with pytest.raises(ValueError, match='step 8: 3 masked cells had no MIM window slot'):
+    pending.read('is step 6')
+
+
 def test_sigterm_saves_and_an_old_format_checkpoint_resumes_exactly(tmp_path, monkeypatch):
   """SIGTERM during step 1 saves step 1 and returns; that checkpoint, with its data item
   rewritten as checkpoints before per-process iterator states had it, resumes bit-identically."""

@@ -14,9 +14,19 @@ both upsampled to each scale by repetition:
 * the reconstruction windows are the union of the masked coarse cells of both
   images (`j = i`); `ids_image0/1` say in which image a window is masked.
 
-Static shapes: every coarse cell is a window slot (`[B * L]`, flat `(b, i)`
-order = the official `nonzero` order) with `valid` = the union; the fine
-process works per window, so the extra slots change nothing but cost.
+Static shapes: by default every coarse cell is a window slot (`[B * L]`, flat
+`(b, i)` order = the official `nonzero` order) with `valid` = the union; the
+fine process works per window, so the extra slots change nothing but cost.
+With `masked_patches` (the most patches a mask of the data masks in one image;
+the data pipeline's masks mask exactly that many, `data.kaist.mim_mask`), the
+union of a pair's two masks covers at most `2 * masked_patches` patches, and
+each pair gets only that many cells' slots (its union cells first, in the
+official order, then padding): with the official ratio 0.5 and bottom margin
+0.4 that is 60% of the cells, where the fine stage on every cell was most of
+the step's time (docs/training.md). Not in the official code (it selects the
+union with a dynamic `nonzero`); the valid windows, their order and the loss
+are the same. A mask with more masked patches than declared would lose
+windows: `num_dropped` counts them and training stops on it.
 """
 from __future__ import annotations
 
@@ -39,7 +49,9 @@ class PretrainOutput:
 
   pred0/pred1 `[M, WW, s*s]`: `out_proj` of the fine windows; b_ids, i_ids,
   j_ids (= i_ids) `[M]`; valid `[M]`: masked in either image; ids_image0/1
-  `[M]`: masked in that image; masked_image0/1 `[B, H, W]`: the model input.
+  `[M]`: masked in that image; masked_image0/1 `[B, H, W]`: the model input;
+  num_dropped `[]` int32: union cells beyond the slots (0 unless the masks mask
+  more than `masked_patches`).
   """
   pred0: jax.Array
   pred1: jax.Array
@@ -51,6 +63,19 @@ class PretrainOutput:
   ids_image1: jax.Array
   masked_image0: jax.Array
   masked_image1: jax.Array
+  num_dropped: jax.Array
+
+
+def window_slots(valid: jax.Array, per_pair: int):
+  """The first `per_pair` True cells of each pair, in order.
+
+  valid `[B, L]` bool -> (cell ids `[B, per_pair]` int32 (0 where unused), used
+  `[B, per_pair]` bool, number of True cells beyond `per_pair` `[]` int32).
+  """
+  cells = jax.vmap(lambda v: jnp.nonzero(v, size=per_pair, fill_value=0)[0])(valid)
+  count = valid.sum(axis=1)
+  used = jnp.arange(per_pair) < count[:, None]
+  return cells.astype(jnp.int32), used, jnp.maximum(count - per_pair, 0).sum().astype(jnp.int32)
 
 
 def upsample_patch_mask(mae_mask: jax.Array, scale: int) -> jax.Array:
@@ -96,10 +121,13 @@ class XoFTRPretrain(SharedStages):
 
   def __call__(self, image0: jax.Array, image1: jax.Array, mae_mask0: jax.Array,
                mae_mask1: jax.Array, mask0: Optional[jax.Array] = None,
-               mask1: Optional[jax.Array] = None, train: bool = True) -> PretrainOutput:
+               mask1: Optional[jax.Array] = None, train: bool = True,
+               masked_patches: Optional[int] = None) -> PretrainOutput:
     """image0/1 `[B, H, W, 1]` normalised images (`image*_norm`); mae_mask0/1
     `[B, P]` (1 = masked); mask0/1 optional coarse padding masks `[B, H/8, W/8]`.
-    With `train`, apply with `mutable=['batch_stats']`."""
+    `masked_patches`: the most masked patches of one mask (static; None: no bound,
+    a slot per cell; module docstring). With `train`, apply with
+    `mutable=['batch_stats']`."""
     c = self.config
     stride_c = c.resolution[0]
     patch = c.pretrain_patch_size
@@ -141,10 +169,21 @@ class XoFTRPretrain(SharedStages):
       m1 = (ones(fc1) if mask1 is None else mask1.astype(bool)).reshape(b, -1)
       t0, t1 = self.transform(fc0, fc1, m0, m1)
 
-      in0, in1 = (r.reshape(-1) == 1 for r in regions_c)
-      num_cells = fc0.shape[1] * fc0.shape[2]
-      b_ids = jnp.repeat(jnp.arange(b, dtype=jnp.int32), num_cells)
-      i_ids = jnp.tile(jnp.arange(num_cells, dtype=jnp.int32), b)
+      in0, in1 = (r.reshape(b, -1) == 1 for r in regions_c)
+      num_cells = in0.shape[1]
+      num_patches = mae_mask0.shape[1]
+      per_pair = num_cells
+      if masked_patches is not None:
+        per_pair = min(num_patches, 2 * masked_patches) * (num_cells // num_patches)
+      if per_pair < num_cells:
+        cells, used, num_dropped = window_slots(in0 | in1, per_pair)
+        in0, in1 = (jnp.take_along_axis(r, cells, axis=1) & used for r in (in0, in1))
+      else:
+        cells = jnp.broadcast_to(jnp.arange(num_cells, dtype=jnp.int32), (b, num_cells))
+        num_dropped = jnp.zeros((), jnp.int32)
+      b_ids = jnp.repeat(jnp.arange(b, dtype=jnp.int32), per_pair)
+      i_ids = cells.reshape(-1)
+      in0, in1 = in0.reshape(-1), in1.reshape(-1)
       maps = lambda t, fc: t.reshape(fc.shape)
       win0, win1 = self.fine_process(
           (maps(t0, fc0), fc0, fm0, ff0), (maps(t1, fc1), fc1, fm1, ff1),
@@ -152,7 +191,8 @@ class XoFTRPretrain(SharedStages):
       pred0, pred1 = self.out_proj(win0), self.out_proj(win1)
     return PretrainOutput(pred0=pred0, pred1=pred1, b_ids=b_ids, i_ids=i_ids, j_ids=i_ids,
                           valid=in0 | in1, ids_image0=in0, ids_image1=in1,
-                          masked_image0=images[0][..., 0], masked_image1=images[1][..., 0])
+                          masked_image0=images[0][..., 0], masked_image1=images[1][..., 0],
+                          num_dropped=num_dropped)
 
 
 def build(config: ml_collections.ConfigDict) -> XoFTRPretrain:

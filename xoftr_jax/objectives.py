@@ -94,21 +94,24 @@ def matching_loss(params, batch_stats, batch, rng, net: model_lib.XoFTR,
 
 
 def pretrain_loss(params, batch_stats, batch, net: mim.XoFTRPretrain,
-                  config: ml_collections.ConfigDict):
+                  config: ml_collections.ConfigDict, masked_patches: int | None = None):
   """The MIM loss of one batch: `(loss, (terms, new_batch_stats, aux))`.
 
-  terms = `losses.pretrain_loss` (`loss`, `loss0`, `loss1`); aux = the model
-  outputs and the targets.
+  terms = `losses.pretrain_loss` (`loss`, `loss0`, `loss1`) and `windows_dropped`
+  (`PretrainOutput.num_dropped`); aux = the model outputs and the targets.
+  `masked_patches`: the masks' bound on masked patches per image, which sizes the
+  window slots (`mim.XoFTRPretrain`; None: a slot per cell).
   """
   out, state = net.apply(
       {'params': params, 'batch_stats': batch_stats},
       _nhwc(batch['image0_norm'], 'image0_norm'), _nhwc(batch['image1_norm'], 'image1_norm'),
       batch['mae_mask0'], batch['mae_mask1'], batch.get('mask0'), batch.get('mask1'),
-      train=True, mutable=['batch_stats'])
+      train=True, masked_patches=masked_patches, mutable=['batch_stats'])
   target0 = losses.patchify(batch['image0_norm'], config)
   target1 = losses.patchify(batch['image1_norm'], config)
   terms = losses.pretrain_loss(out.pred0, out.pred1, target0, target1, out.b_ids, out.i_ids,
                                out.j_ids, out.ids_image0, out.ids_image1, out.valid)
+  terms['windows_dropped'] = out.num_dropped
   aux = {'output': out, 'target0': target0, 'target1': target1}
   return terms['loss'], (terms, state['batch_stats'], aux)
 

@@ -88,7 +88,12 @@ def loss_fn(config, net):
   """`(params, batch_stats, batch, rng) -> (loss, (terms, new batch_stats, aux))`."""
   if config.objective == 'matching':
     return lambda p, bs, batch, rng: objectives.matching_loss(p, bs, batch, rng, net, config)
-  return lambda p, bs, batch, rng: objectives.pretrain_loss(p, bs, batch, net, config)
+  # MIM: window slots sized by the training data's masks (mim.XoFTRPretrain).
+  train_data = config.get('data', {}).get('train')
+  bound = lambda batch: (None if train_data is None else
+                         data_lib.mim_masked_patches(train_data, batch['mae_mask0'].shape[1]))
+  return lambda p, bs, batch, rng: objectives.pretrain_loss(p, bs, batch, net, config,
+                                                            bound(batch))
 
 
 def batch_keys(config):
@@ -499,6 +504,11 @@ class _PendingMetrics:
         raise NonFiniteLossError(
             f'non-finite loss {float(m["loss"])} (gradient norm {float(m["grad_norm"])}) at step '
             f'{step}: stopping; the last good checkpoint {where}')
+      if m.get('windows_dropped', 0) > 0:
+        raise ValueError(
+            f'step {step}: {int(m["windows_dropped"])} masked cells had no MIM window slot: the '
+            'MAE masks mask more patches than the data config says (data.pipeline.'
+            f'mim_masked_patches); stopping; the last good checkpoint {where}')
     self.steps, self.metrics = [], []
     return {k: float(v) for k, v in host[-1].items()} if host else None
 

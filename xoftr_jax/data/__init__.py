@@ -41,7 +41,8 @@ import importlib
 
 _LAZY = {'check_example': 'batch', 'WARP_DEPTH': 'batch', 'WARP_HOMOGRAPHY': 'batch',
          'build_eval_loader': 'pipeline', 'build_source': 'pipeline',
-         'build_train_loader': 'pipeline', 'example_rng': 'pipeline', 'Loader': 'pipeline'}
+         'build_train_loader': 'pipeline', 'example_rng': 'pipeline', 'Loader': 'pipeline',
+         'mim_masked_patches': 'pipeline'}
 __all__ = sorted(_LAZY)
 
 

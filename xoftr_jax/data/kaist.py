@@ -31,6 +31,12 @@ from xoftr_jax.data import sources
 _SPLIT_RANGES = {'train': (0.0, 0.9), 'val': (0.9, 1.0)}
 
 
+def masked_patch_count(num_patches: int, mask_ratio: float,
+                       margins: tuple[float, float, float, float]) -> int:
+  """How many of `num_patches` patches `mim_mask` masks: always exactly this many."""
+  return num_patches - int(num_patches * (1 - mask_ratio * (1 - sum(margins))))
+
+
 def mim_mask(size: int, patch_size: int, mask_ratio: float,
              margins: tuple[float, float, float, float],
              rng: np.random.Generator) -> np.ndarray:
@@ -44,7 +50,7 @@ def mim_mask(size: int, patch_size: int, mask_ratio: float,
   if side == 0:
     raise ValueError(f'image size {size} is smaller than the MIM patch size {patch_size}')
   num = side * side
-  len_keep = int(num * (1 - mask_ratio * (1 - sum(margins))))
+  len_keep = num - masked_patch_count(num, mask_ratio, margins)
   up, bottom, left, right = (int(m * side) for m in margins)
   noise = rng.random((side, side))
   noise[:up] = 0

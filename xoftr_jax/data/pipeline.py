@@ -121,6 +121,25 @@ def build_source(data_config) -> sources.Source:
   return built[0] if len(built) == 1 else sources.ConcatSource(built)
 
 
+def mim_masked_patches(data_config, num_patches: int) -> int:
+  """The most patches that a MIM source of `data_config` masks in one image of
+  `num_patches` patches (`kaist.masked_patch_count`; `num_patches` if it has none).
+
+  The pretraining model's window slots are sized by it (`mim.XoFTRPretrain`)."""
+  counts = []
+  for name in sorted(data_config.sources):
+    options = _as_dict(data_config.sources[name])
+    kind = options.get('kind')
+    prefix = '' if kind == 'kaist' else 'mim_'
+    if kind not in SOURCE_KINDS or (prefix and not options.get('mim_patch_size')):
+      continue
+    defaults = inspect.signature(SOURCE_KINDS[kind]).parameters
+    ratio, margins = (options.get(prefix + key, defaults[prefix + key].default)
+                      for key in ('mask_ratio', 'margins'))
+    counts.append(kaist.masked_patch_count(num_patches, ratio, tuple(margins)))
+  return max(counts, default=num_patches)
+
+
 class _ExampleReader:
   """Maps a process-local stream index to its example (picklable for workers)."""
 
