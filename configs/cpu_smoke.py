@@ -32,8 +32,10 @@ def get_config(objective: str = 'matching'):
     src.resize = 128
     split.worker_count = 0
   if objective == 'pretrain':
-    # MIM on the aligned pairs: 64-px patches on 128-px squares (4 patches).
-    data.train.sources.roadscene.mim_patch_size = 64
+    # MIM on the aligned pairs: 32-px patches on 128-px squares (16 patches, 5 masked per
+    # image, so each pair gets 10 patches' window slots: mim.py's mask-sized slots).
+    config.model.pretrain_patch_size = 32
+    data.train.sources.roadscene.mim_patch_size = 32
     data.train.sources.roadscene.mim_mask_ratio = 0.5
     config.data = data_presets.ml_collections.ConfigDict({'train': data.train})
   else:

@@ -60,6 +60,9 @@ def _flags(root, workdir, config, steps):
               f'--config.data.{split}.sources.roadscene.resize=64']
   if ':pretrain' not in config:
     flags += ['--config.eval.every_steps=2', '--config.eval.max_pairs=2']
+  else:   # 16 patches of 16 px, 5 masked per image: the mask-sized window slots (mim.py)
+    flags += ['--config.model.pretrain_patch_size=16',
+              '--config.data.train.sources.roadscene.mim_patch_size=16']
   return flags
 
 
