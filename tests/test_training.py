@@ -140,8 +140,12 @@ def test_the_project_runs_keep_their_schedules():
 
 def test_pretraining_end_to_end(pairs, tmp_path):
   from xoftr_jax import training
-  result = training.train_and_evaluate(smoke_config(pairs, 'pretrain', total_steps=2,
-                                                    log_every_steps=1), tmp_path / 'mim')
+  # 16-px patches on the 64-px images: 16 patches, 5 masked each, so 10 patches' window slots
+  # per pair (the mask-sized slots of mim.py), and the picture placed by their cell ids.
+  config = smoke_config(pairs, 'pretrain', total_steps=2, log_every_steps=1,
+                        **{'model.pretrain_patch_size': 16,
+                           'data.train.sources.roadscene.mim_patch_size': 16})
+  result = training.train_and_evaluate(config, tmp_path / 'mim')
   assert result['step'] == 2 and np.isfinite(result['loss']) and result['loss0'] > 0
   assert (tmp_path / 'mim' / 'checkpoints' / '2').is_dir()
   assert list((tmp_path / 'mim' / 'tensorboard').glob('events.out.tfevents.*'))
@@ -222,16 +226,22 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monk
   assert not list((tmp_path / 'deferred' / 'checkpoints').iterdir())
 
 
-def test_dropped_mim_windows_stop_training_with_the_step_named():
-  """A MIM step whose masks masked more than the data config declares (its windows did not
-  all get a slot) stops the run when its metrics are read, naming the step."""
+def test_masks_that_mask_more_than_the_data_recipe_are_refused_before_the_step():
+  """The MIM window slots are sized by config.data.train's mask recipe: a batch whose
+  masks mask more patches (windows would be dropped) is refused on the host, by name."""
   from xoftr_jax import training
-  pending = training._PendingMetrics()
-  for step, dropped in ((7, 0), (8, 3)):
-    pending.add(step, {'loss': np.float32(1.0), 'grad_norm': np.float32(2.0),
-                       'windows_dropped': np.int32(dropped)})
-  with pytest.raises(ValueError, match='step 8: 3 masked cells had no MIM window slot'):
-    pending.read('is step 6')
+  from xoftr_jax.configs import cpu_smoke
+  config = cpu_smoke.get_config('pretrain')      # 32-px patches, ratio 0.5, margins (0, .4, 0, 0)
+  assert training.mim_masked_patches(config, 16) == 5
+  local = {'mae_mask0': np.zeros((2, 16), np.float32), 'mae_mask1': np.zeros((2, 16), np.float32)}
+  local['mae_mask0'][:, :5] = local['mae_mask1'][:, 11:] = 1
+  training.check_mim_masks(config, local)
+  local['mae_mask1'][1, 0] = 1
+  with pytest.raises(ValueError, match='mae_mask1 masks 6 of 16 patches, more than the 5'):
+    training.check_mim_masks(config, local)
+  del config.data                                  # no data recipe: a slot per cell, no check
+  assert training.mim_masked_patches(config, 16) is None
+  training.check_mim_masks(config, local)
 
 
 def test_sigterm_saves_and_an_old_format_checkpoint_resumes_exactly(tmp_path, monkeypatch):

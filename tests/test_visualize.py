@@ -139,3 +139,20 @@ def test_bad_arguments():
     visualize.draw_matches(a, b, np.zeros((3, 2)), np.zeros((3, 2)), inliers=np.ones(2, bool))
   with pytest.raises(ValueError, match='order'):
     visualize.draw_matches(a, b, np.zeros((0, 2)), np.zeros((0, 2)), order='hsv')
+
+
+def test_mim_picture_places_each_window_at_its_cell():
+  """Rows of pred are placed by their cell ids, so a packed slot order (the MIM model's
+  mask-sized slots) draws the same picture as one row per cell."""
+  rng = np.random.default_rng(0)
+  h = w = 32                                   # 4 x 4 coarse cells, windows of 5 x 5 tokens of 2 x 2
+  masked, target = rng.standard_normal((2, h, w)).astype(np.float32)
+  pred = rng.standard_normal((16, 25, 4)).astype(np.float32)
+  shown = np.zeros(16, bool)
+  shown[[1, 6, 11]] = True
+  per_cell = visualize.mim_picture(masked, target, pred, np.arange(16), shown)
+  packed = visualize.mim_picture(masked, target, np.concatenate([pred[shown], pred[:2]]),
+                                 np.array([1, 6, 11, 0, 0]), np.array([1, 1, 1, 0, 0], bool))
+  np.testing.assert_array_equal(packed, per_cell)
+  nothing = visualize.mim_picture(masked, target, pred, np.arange(16), np.zeros(16, bool))
+  assert (nothing != per_cell).any()           # the shown windows are drawn

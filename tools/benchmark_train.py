@@ -72,6 +72,7 @@ def synthetic_batch(size: int, batch: int, objective: str, patch: int):
   import cv2
   import numpy as np
   from xoftr_jax import homography
+  from xoftr_jax.data import kaist
   rng = np.random.default_rng(0)
   out = {k: [] for k in ('image0', 'image1', 'H_0to1')}
   for _ in range(batch):
@@ -88,7 +89,9 @@ def synthetic_batch(size: int, batch: int, objective: str, patch: int):
     for n in (0, 1):
       img = b[f'image{n}']
       b[f'image{n}_norm'] = (img - img.mean((1, 2), keepdims=True)) / (img.std((1, 2), keepdims=True) + 1e-6)
-      b[f'mae_mask{n}'] = (rng.random((batch, (size // patch) ** 2)) < 0.5).astype(np.float32)
+      # The official mask recipe (ratio 0.5, bottom margin 0.4), as the data pipeline draws it.
+      b[f'mae_mask{n}'] = np.stack([kaist.mim_mask(size, patch, 0.5, (0.0, 0.4, 0.0, 0.0), rng)
+                                    for _ in range(batch)])
   return b
 
 
@@ -110,6 +113,8 @@ def _setup(args, name: str):
                               batch_stats=v.get('batch_stats', {}), opt_state=tx.init(v['params']),
                               rng=jax.random.PRNGKey(1))
   batch = synthetic_batch(args.size, args.batch, args.objective, config.model.pretrain_patch_size)
+  if args.objective == 'pretrain':
+    training.check_mim_masks(config, batch)   # the config's MIM window slots hold these masks
   batch = {k: jnp.asarray(batch[k]) for k in training.batch_keys(config) if k in batch}
   return config, net, tx, state, batch
 

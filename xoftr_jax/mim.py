@@ -45,7 +45,7 @@ from xoftr_jax.model import SharedStages
 
 @flax.struct.dataclass
 class PretrainOutput:
-  """Reconstruction windows, `[M = B * L]` slots.
+  """Reconstruction windows, `M` slots (`B * L`, or `B` times the mask-sized slots per pair).
 
   pred0/pred1 `[M, WW, s*s]`: `out_proj` of the fine windows; b_ids, i_ids,
   j_ids (= i_ids) `[M]`; valid `[M]`: masked in either image; ids_image0/1
@@ -175,7 +175,7 @@ class XoFTRPretrain(SharedStages):
       per_pair = num_cells
       if masked_patches is not None:
         per_pair = min(num_patches, 2 * masked_patches) * (num_cells // num_patches)
-      if per_pair < num_cells:
+      if 0 < per_pair < num_cells:     # (no masked patch: no valid window either way)
         cells, used, num_dropped = window_slots(in0 | in1, per_pair)
         in0, in1 = (jnp.take_along_axis(r, cells, axis=1) & used for r in (in0, in1))
       else:

@@ -89,11 +89,26 @@ def loss_fn(config, net):
   if config.objective == 'matching':
     return lambda p, bs, batch, rng: objectives.matching_loss(p, bs, batch, rng, net, config)
   # MIM: window slots sized by the training data's masks (mim.XoFTRPretrain).
+  return lambda p, bs, batch, rng: objectives.pretrain_loss(
+      p, bs, batch, net, config, mim_masked_patches(config, batch['mae_mask0'].shape[1]))
+
+
+def mim_masked_patches(config, num_patches: int) -> int | None:
+  """The most patches a MAE mask of `config.data.train` masks (None without a data config)."""
   train_data = config.get('data', {}).get('train')
-  bound = lambda batch: (None if train_data is None else
-                         data_lib.mim_masked_patches(train_data, batch['mae_mask0'].shape[1]))
-  return lambda p, bs, batch, rng: objectives.pretrain_loss(p, bs, batch, net, config,
-                                                            bound(batch))
+  return None if train_data is None else data_lib.mim_masked_patches(train_data, num_patches)
+
+
+def check_mim_masks(config, local: dict) -> None:
+  """Raises ValueError if a MAE mask of the batch masks more patches than the data config
+  declares: its union windows would not all get a slot (`mim.XoFTRPretrain`)."""
+  for side in (0, 1):
+    mae = np.asarray(local[f'mae_mask{side}'])
+    bound = mim_masked_patches(config, mae.shape[1])
+    if bound is not None and mae.sum(axis=1).max() > bound:
+      raise ValueError(f'mae_mask{side} masks {int(mae.sum(axis=1).max())} of {mae.shape[1]} '
+                       f'patches, more than the {bound} that config.data.train\'s mask recipe '
+                       'gives (data.pipeline.mim_masked_patches): MIM windows would be dropped')
 
 
 def batch_keys(config):
@@ -183,7 +198,7 @@ def _add_picture(writer, tag: str, bgr: np.ndarray, step: int) -> None:
 # MIM pictures (pretraining): built and called on every process.
 # ----------------------------------------------------------------------------
 def make_mim_picture_forward(config, net, state_shardings, mesh):
-  """Jitted `(state, batch) -> {masked_image0 [B,H,W], pred0 [M,...], b_ids, shown [M]}`.
+  """Jitted `(state, batch) -> {masked_image0 [B,H,W], pred0 [M,...], b_ids, i_ids, shown [M]}`.
 
   A collective (BatchNorm in training mode reduces over the global batch):
   every process calls it. Outputs are sharded on 'data', whole examples per
@@ -194,7 +209,7 @@ def make_mim_picture_forward(config, net, state_shardings, mesh):
   def forward(state, batch):
     out = compute(state.params, state.batch_stats, batch, state.rng)[1][2]['output']
     return {'masked_image0': out.masked_image0, 'pred0': out.pred0, 'b_ids': out.b_ids,
-            'shown': out.ids_image0 & out.valid}
+            'i_ids': out.i_ids, 'shown': out.ids_image0 & out.valid}
 
   return jax.jit(forward, in_shardings=(state_shardings, distributed.data_sharding(mesh)),
                  out_shardings=distributed.data_sharding(mesh),
@@ -208,11 +223,10 @@ def _log_mim_picture(writer, out, target: np.ndarray, stride: int, step: int) ->
   """
   b_ids = distributed.first_local_rows(out['b_ids'])
   first = b_ids == b_ids[0]
-  pred = distributed.first_local_rows(out['pred0'])[first]
-  shown = distributed.first_local_rows(out['shown'])[first]
+  rows = lambda key: distributed.first_local_rows(out[key])[first]
   masked = distributed.first_local_rows(out['masked_image0'])[0]
-  _add_picture(writer, 'train/mim_image0', visualize.mim_picture(masked, target, pred, shown,
-                                                                 stride), step)
+  _add_picture(writer, 'train/mim_image0', visualize.mim_picture(
+      masked, target, rows('pred0'), rows('i_ids'), rows('shown'), stride), step)
 
 
 # ----------------------------------------------------------------------------
@@ -504,11 +518,6 @@ class _PendingMetrics:
         raise NonFiniteLossError(
             f'non-finite loss {float(m["loss"])} (gradient norm {float(m["grad_norm"])}) at step '
             f'{step}: stopping; the last good checkpoint {where}')
-      if m.get('windows_dropped', 0) > 0:
-        raise ValueError(
-            f'step {step}: {int(m["windows_dropped"])} masked cells had no MIM window slot: the '
-            'MAE masks mask more patches than the data config says (data.pipeline.'
-            f'mim_masked_patches); stopping; the last good checkpoint {where}')
     self.steps, self.metrics = [], []
     return {k: float(v) for k, v in host[-1].items()} if host else None
 
@@ -598,6 +607,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
   # ---- Loop.
   def next_batch():
     local = next(iterator)
+    if config.objective == 'pretrain':
+      check_mim_masks(config, local)
     return local, distributed.global_batch({k: local[k] for k in keys if k in local}, mesh)
 
   preemption = _Preemption()

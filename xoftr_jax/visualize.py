@@ -216,14 +216,14 @@ def _to_u8(image: np.ndarray, lo: float, hi: float) -> np.ndarray:
   return np.clip((image - lo) / max(hi - lo, 1e-6) * 255.0, 0, 255).astype(np.uint8)
 
 
-def mim_picture(masked: np.ndarray, target: np.ndarray, pred: np.ndarray, masked_cells: np.ndarray,
-                stride: int = 8) -> np.ndarray:
+def mim_picture(masked: np.ndarray, target: np.ndarray, pred: np.ndarray, cells: np.ndarray,
+                shown: np.ndarray, stride: int = 8) -> np.ndarray:
   """MIM pretraining picture: masked input | reconstruction | target (BGR uint8).
 
-  masked, target `[H, W]` (normalised images); pred `[L, WW, s*s]` decoded
-  windows of the `L` coarse cells (token (h, w) pixel (p, q) lies at
-  `(stride*y - stride/2 + s*h + p, stride*x - stride/2 + s*w + q)`, the official
-  patchify layout); masked_cells `[L]` bool: cells whose prediction is shown.
+  masked, target `[H, W]` (normalised images); pred `[M, WW, s*s]` decoded
+  windows, row k at coarse cell `cells[k]` (`[M]` int, row-major; token (h, w)
+  pixel (p, q) lies at `(stride*y - stride/2 + s*h + p, stride*x - stride/2 +
+  s*w + q)`, the official patchify layout); shown `[M]` bool: rows drawn.
   """
   h, w = target.shape
   ww, ss = pred.shape[1], pred.shape[2]
@@ -233,9 +233,9 @@ def mim_picture(masked: np.ndarray, target: np.ndarray, pred: np.ndarray, masked
   width_c = w // stride
   recon = masked.astype(np.float32).copy()
   canvas = np.pad(recon, half)
-  for cell in np.nonzero(masked_cells)[0]:
-    y, x = divmod(int(cell), width_c)
-    block = pred[cell].reshape(win, win, s, s).transpose(0, 2, 1, 3).reshape(size, size)
+  for row in np.nonzero(shown)[0]:
+    y, x = divmod(int(cells[row]), width_c)
+    block = pred[row].reshape(win, win, s, s).transpose(0, 2, 1, 3).reshape(size, size)
     canvas[y * stride:y * stride + size, x * stride:x * stride + size] = block
   recon = canvas[half:half + h, half:half + w]
   lo, hi = float(np.percentile(target, 1)), float(np.percentile(target, 99))

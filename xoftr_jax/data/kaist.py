@@ -34,7 +34,8 @@ _SPLIT_RANGES = {'train': (0.0, 0.9), 'val': (0.9, 1.0)}
 def masked_patch_count(num_patches: int, mask_ratio: float,
                        margins: tuple[float, float, float, float]) -> int:
   """How many of `num_patches` patches `mim_mask` masks: always exactly this many."""
-  return num_patches - int(num_patches * (1 - mask_ratio * (1 - sum(margins))))
+  keep = int(num_patches * (1 - mask_ratio * (1 - sum(margins))))
+  return num_patches - min(max(keep, 0), num_patches)
 
 
 def mim_mask(size: int, patch_size: int, mask_ratio: float,
