@@ -22,11 +22,12 @@ the data pipeline's masks mask exactly that many, `data.kaist.mim_mask`), the
 union of a pair's two masks covers at most `2 * masked_patches` patches, and
 each pair gets only that many cells' slots (its union cells first, in the
 official order, then padding): with the official ratio 0.5 and bottom margin
-0.4 that is 60% of the cells, where the fine stage on every cell was most of
-the step's time (docs/training.md). Not in the official code (it selects the
+0.4 that is about 60% of the cells, where the fine stage on every cell was most
+of the step's time (docs/training.md). Not in the official code (it selects the
 union with a dynamic `nonzero`); the valid windows, their order and the loss
 are the same. A mask with more masked patches than declared would lose
-windows: `num_dropped` counts them and training stops on it.
+windows: `num_dropped` counts them, and train.py refuses such a batch before
+its step (`training.check_mim_masks`).
 """
 from __future__ import annotations
 
