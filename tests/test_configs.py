@@ -182,9 +182,10 @@ def _flat(config, prefix=''):
   return out
 
 
-@pytest.mark.parametrize('small, tiny', [('xoftr_tiny_mim:small', 'xoftr_tiny_mim'),
-                                         ('xoftr_tiny_general:small_mim', 'xoftr_tiny_general:mim')])
-def test_small_arms_differ_from_the_tiny_ones_in_width_only(small, tiny):
+@pytest.mark.parametrize('small, tiny, start', [
+    ('xoftr_tiny_mim:small', 'xoftr_tiny_mim', None),
+    ('xoftr_tiny_general:small_mim', 'xoftr_tiny_general:mim', 'runs/mim_small')])
+def test_small_arms_differ_from_the_tiny_ones_in_width_only(small, tiny, start):
   """The capacity arm of issue #14: the small recipes are the tiny ones with xoftr_small's
   model widths (and the small MIM run as the start), nothing else."""
   a, b = _flat(config_utils.load_config(small)), _flat(config_utils.load_config(tiny))
@@ -196,5 +197,5 @@ def test_small_arms_differ_from_the_tiny_ones_in_width_only(small, tiny):
   widths = _flat(config_utils.load_config('xoftr_small'))
   assert all(a[k] == widths[k] for k in differ - {'init_from'})
   assert config_utils.validate(config_utils.load_config(small))
-  if 'init_from' in differ:
-    assert a['init_from'] == 'runs/mim_small'
+  assert ('init_from' in differ) == (start is not None)
+  assert start is None or a['init_from'] == start

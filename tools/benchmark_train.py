@@ -267,13 +267,15 @@ def jax_train_worker(job: dict):
   official, weights, arrays = _fixture(job)
   objective = job['objective']
   config = training_common.add_training_fields(config_utils.from_official(official), objective)
-  config = config_utils.apply_overrides(config, job['overrides'])
   if objective == 'pretrain':
     # The official pretraining data (the fixture's masks: MASK_RATIO 0.5, margins (0, 0.4, 0,
     # 0)): train.py sizes the MIM window slots by it (mim.XoFTRPretrain); checked below.
     from xoftr_jax.configs import data_presets
     config.data = data_presets.get_config('kaist_pretrain')
+  config = config_utils.apply_overrides(config, job['overrides'])
   batch = compare_torch.port_training_batch(arrays, objective)
+  if objective == 'pretrain':
+    training.check_mim_masks(config, batch)   # as train.py: the slots hold the fixture's masks
   config.batch_size = int(batch['mask0'].shape[0])
   net, _ = training.build_model(config)
   shapes = (model_lib if objective == 'matching' else mim).variable_shapes(net)
@@ -290,12 +292,6 @@ def jax_train_worker(job: dict):
       state, batch).compile(runtime.compiler_options())   # as train.py
   compile_s = time.perf_counter() - t0
   runtime.release_compile_memory()   # as train.py does before its first step
-  if objective == 'pretrain':
-    state, metrics = compiled(state, batch)      # (the state is donated: one warm-up step)
-    dropped = int(metrics['windows_dropped'])
-    if dropped:
-      raise ValueError(f'the fixture masks mask more than the official recipe: {dropped} '
-                       'MIM windows dropped')
   held = [state]
 
   def step():

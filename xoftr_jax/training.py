@@ -102,11 +102,13 @@ def mim_masked_patches(config, num_patches: int) -> int | None:
 def check_mim_masks(config, local: dict) -> None:
   """Raises ValueError if a MAE mask of the batch masks more patches than the data config
   declares: its union windows would not all get a slot (`mim.XoFTRPretrain`)."""
+  bound = mim_masked_patches(config, np.shape(local['mae_mask0'])[1])   # both: one patch grid
+  if bound is None:
+    return
   for side in (0, 1):
-    mae = np.asarray(local[f'mae_mask{side}'])
-    bound = mim_masked_patches(config, mae.shape[1])
-    if bound is not None and mae.sum(axis=1).max() > bound:
-      raise ValueError(f'mae_mask{side} masks {int(mae.sum(axis=1).max())} of {mae.shape[1]} '
+    most = int(np.asarray(local[f'mae_mask{side}']).sum(axis=1).max())
+    if most > bound:
+      raise ValueError(f'mae_mask{side} masks {most} of {np.shape(local[f"mae_mask{side}"])[1]} '
                        f'patches, more than the {bound} that config.data.train\'s mask recipe '
                        'gives (data.pipeline.mim_masked_patches): MIM windows would be dropped')
 
