@@ -1,9 +1,6 @@
 """Reading official checkpoints without torch, key mapping errors, and the project's own format."""
-import io
 import os
 import pickle
-import sys
-import types
 import zipfile
 from collections import OrderedDict
 
@@ -12,61 +9,17 @@ import numpy as np
 import pytest
 
 from xoftr_jax import checkpoint, config_utils, model as model_lib
-
-
-def _torch_zip(path, obj, storages):
-  """Writes `obj` as torch's zip format, without torch: a fake `torch` module provides the globals."""
-  fake = types.ModuleType('torch')
-  fake_utils = types.ModuleType('torch._utils')
-
-  class FloatStorage:  # only its qualified name matters
-    pass
-
-  def _rebuild_tensor_v2(*args):
-    raise AssertionError('never called while writing')
-
-  FloatStorage.__module__, _rebuild_tensor_v2.__module__ = 'torch', 'torch._utils'
-  FloatStorage.__qualname__, _rebuild_tensor_v2.__qualname__ = 'FloatStorage', '_rebuild_tensor_v2'
-  fake.FloatStorage, fake_utils._rebuild_tensor_v2, fake._utils = FloatStorage, _rebuild_tensor_v2, fake_utils
-
-  class Tensor:
-    def __init__(self, key, offset, shape, stride):
-      self.args = (('storage', key), offset, shape, stride, False, OrderedDict())
-
-    def __reduce__(self):
-      return _rebuild_tensor_v2, self.args
-
-  class Pickler(pickle.Pickler):
-    def persistent_id(self, o):
-      if isinstance(o, tuple) and len(o) == 2 and o[0] == 'storage':
-        return ('storage', FloatStorage, o[1], 'cpu', storages[o[1]].size)
-      return None
-
-  saved = {k: sys.modules.get(k) for k in ('torch', 'torch._utils')}
-  sys.modules['torch'], sys.modules['torch._utils'] = fake, fake_utils
-  try:
-    buf = io.BytesIO()
-    Pickler(buf, protocol=2).dump(obj(Tensor))
-  finally:
-    for k, v in saved.items():
-      if v is None:
-        sys.modules.pop(k, None)
-      else:
-        sys.modules[k] = v
-  with zipfile.ZipFile(path, 'w') as zf:
-    zf.writestr('archive/data.pkl', buf.getvalue())
-    for key, arr in storages.items():
-      zf.writestr(f'archive/data/{key}', np.asarray(arr, np.float32).tobytes())
+from xoftr_testing.torch_pickle import View, torch_save
 
 
 def test_reads_strided_views_of_shared_storages_in_a_bare_state_dict(tmp_path):
   base = np.arange(24, dtype=np.float32)
   path = tmp_path / 'bare.pth'
-  _torch_zip(path, lambda T: OrderedDict([
-      ('a', T('0', 0, (2, 3), (3, 1))),          # contiguous
-      ('b', T('0', 6, (3, 2), (1, 3))),          # transposed view at an offset
-      ('c', T('1', 0, (), ())),                  # scalar
-  ]), {'0': base, '1': np.array([7.0])})
+  torch_save(path, OrderedDict([
+      ('a', View('0', 0, (2, 3), (3, 1))),       # contiguous
+      ('b', View('0', 6, (3, 2), (1, 3))),       # transposed view at an offset
+      ('c', View('1', 0, (), ())),               # scalar
+  ]), {'0': base, '1': np.array([7.0], np.float32)})
   sd = checkpoint.read_torch_state_dict(path)
   np.testing.assert_array_equal(sd['a'], base[:6].reshape(2, 3))
   np.testing.assert_array_equal(sd['b'], base[6:12].reshape(2, 3).T)

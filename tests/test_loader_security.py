@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from xoftr_jax import checkpoint, cli, config_utils, model as model_lib
+from xoftr_testing.torch_pickle import torch_save
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MiB = 1 << 20
@@ -103,83 +104,6 @@ def floats(*values) -> bytes:
 
 
 # --------------------------------------------------------------------------- torch.save stand-in
-
-
-def torch_save(path, obj):
-  """`obj` written as torch.save does (protocol 2, `_rebuild_tensor_v2` of typed storages
-  as persistent ids), without torch: numpy arrays stand for tensors."""
-  import types  # pylint: disable=import-outside-toplevel
-  fake, fake_utils = types.ModuleType('torch'), types.ModuleType('torch._utils')
-
-  def make(name, module):
-    cls = type(name, (), {})
-    cls.__module__, cls.__qualname__ = module, name
-    return cls
-
-  storage_types = {np.dtype(np.float32): make('FloatStorage', 'torch'),
-                   np.dtype(np.int64): make('LongStorage', 'torch')}
-
-  def _rebuild_tensor_v2(*args):
-    raise AssertionError('never called while writing')
-  _rebuild_tensor_v2.__module__, _rebuild_tensor_v2.__qualname__ = 'torch._utils', '_rebuild_tensor_v2'
-  for cls in storage_types.values():
-    setattr(fake, cls.__qualname__, cls)
-  fake_utils._rebuild_tensor_v2, fake._utils = _rebuild_tensor_v2, fake_utils
-  storages = {}
-
-  class Storage:
-    def __init__(self, array):
-      self.key, self.array = str(len(storages)), np.ascontiguousarray(array).reshape(-1)
-      storages[self.key] = self.array
-
-  class Tensor:
-    def __init__(self, array):
-      self.array = np.asarray(array)
-
-    def __reduce__(self):
-      a = self.array
-      stride = tuple(s // a.itemsize for s in np.array(a, order="C").strides)
-      return _rebuild_tensor_v2, (Storage(a), 0, a.shape, stride, False, OrderedDict())
-
-  def wrap(o):
-    if isinstance(o, np.ndarray):
-      return Tensor(o)
-    if isinstance(o, OrderedDict):
-      out = OrderedDict((k, wrap(v)) for k, v in o.items())
-      out.__dict__.update(o.__dict__)
-      return out
-    if isinstance(o, collections.Counter):
-      return o
-    if isinstance(o, dict):
-      return {k: wrap(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-      return type(o)(wrap(v) for v in o)
-    return o
-
-  class Pickler(pickle.Pickler):
-    def persistent_id(self, o):
-      if isinstance(o, Storage):
-        return ('storage', storage_types[o.array.dtype], o.key, 'cpu', o.array.size)
-      return None
-
-  saved = {k: sys.modules.get(k) for k in ('torch', 'torch._utils')}
-  sys.modules['torch'], sys.modules['torch._utils'] = fake, fake_utils
-  try:
-    import io  # pylint: disable=import-outside-toplevel
-    buf = io.BytesIO()
-    Pickler(buf, protocol=2).dump(wrap(obj))
-  finally:
-    for k, v in saved.items():
-      if v is None:
-        sys.modules.pop(k, None)
-      else:
-        sys.modules[k] = v
-  with zipfile.ZipFile(path, 'w') as zf:
-    zf.writestr('archive/data.pkl', buf.getvalue())
-    zf.writestr('archive/byteorder', 'little')
-    for key, arr in storages.items():
-      zf.writestr(f'archive/data/{key}', arr.tobytes())
-  return path
 
 
 # --------------------------------------------------------------------------- process state
@@ -614,7 +538,7 @@ def test_complex_and_bool_weights_are_refused(small):
   for dtype in (np.complex64, np.bool_):
     broken = dict(state)
     broken['backbone.conv1.weight'] = state['backbone.conv1.weight'].astype(dtype)
-    with pytest.raises(checkpoint.CheckpointError, match=f'backbone.conv1.weight has dtype'):
+    with pytest.raises(checkpoint.CheckpointError, match='backbone.conv1.weight has dtype'):
       checkpoint.from_torch_state_dict(broken, template)
 
 
