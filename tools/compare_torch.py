@@ -536,16 +536,23 @@ def official_matching_step(official: str, config: dict, state_dict: dict, arrays
     official_matching_forward(model, loss_fn, spv_cfg, data)
   finally:
     torch.randint = randint
+  grads = _official_backward(model, data)
+  data['sym_epi_dist'] = _official_sym_epi_dist(loss_fn, data)
+  return data, grads, recorded
+
+
+def _official_backward(model, data: dict) -> dict:
+  """`data['loss'].backward()` -> {parameter name: grad (0 where None)}; records in `data`
+  the parameters without a gradient and the BatchNorm running statistics after the step."""
+  import torch
   data['loss'].backward()
-  grads = {n: (p.grad if p.grad is not None else torch.zeros_like(p)).detach().numpy()
-           for n, p in model.named_parameters()}
   data['grad_none_keys'] = [n for n, p in model.named_parameters() if p.grad is None]
   data['bn_after'] = {f'{name}.{k}': v.detach().numpy()
                       for name, m in model.named_modules() if isinstance(m, torch.nn.BatchNorm2d)
                       for k, v in (('running_mean', m.running_mean), ('running_var', m.running_var),
                                    ('num_batches_tracked', m.num_batches_tracked))}
-  data['sym_epi_dist'] = _official_sym_epi_dist(loss_fn, data)
-  return data, grads, recorded
+  return {n: (p.grad if p.grad is not None else torch.zeros_like(p)).detach().numpy()
+          for n, p in model.named_parameters()}
 
 
 def _official_sym_epi_dist(loss_fn, data):
@@ -580,19 +587,10 @@ def official_pretrain_forward(model, loss_fn, data: dict) -> None:
 def official_pretrain_step(official: str, config: dict, state_dict: dict, arrays: dict, dtype):
   """One official MIM step (`PL_XoFTR_Pretrain._trainval_inference` with the MAE masks
   given), then `loss.backward()`. Returns (data dict, {parameter name: grad})."""
-  import torch
   model, loss_fn = official_pretrain_model(official, config, state_dict, dtype)
   data = _torch_inputs(arrays, PRETRAIN_INPUTS, dtype)
   official_pretrain_forward(model, loss_fn, data)
-  data['loss'].backward()
-  grads = {n: (p.grad if p.grad is not None else torch.zeros_like(p)).detach().numpy()
-           for n, p in model.named_parameters()}
-  data['grad_none_keys'] = [n for n, p in model.named_parameters() if p.grad is None]
-  data['bn_after'] = {f'{name}.{k}': v.detach().numpy()
-                      for name, m in model.named_modules() if isinstance(m, torch.nn.BatchNorm2d)
-                      for k, v in (('running_mean', m.running_mean), ('running_var', m.running_var),
-                                   ('num_batches_tracked', m.num_batches_tracked))}
-  return data, grads
+  return data, _official_backward(model, data)
 
 
 def _recorded_draws(z) -> list:
