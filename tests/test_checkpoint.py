@@ -19,7 +19,7 @@ def test_reads_strided_views_of_shared_storages_in_a_bare_state_dict(tmp_path):
       ('a', View('0', 0, (2, 3), (3, 1))),       # contiguous
       ('b', View('0', 6, (3, 2), (1, 3))),       # transposed view at an offset
       ('c', View('1', 0, (), ())),               # scalar
-  ]), {'0': base, '1': np.array([7.0], np.float32)})
+  ]), {'0': base, '1': np.array([7.0], np.float32)}, byteorder=None)   # no byteorder member: little
   sd = checkpoint.read_torch_state_dict(path)
   np.testing.assert_array_equal(sd['a'], base[:6].reshape(2, 3))
   np.testing.assert_array_equal(sd['b'], base[6:12].reshape(2, 3).T)

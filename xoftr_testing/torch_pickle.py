@@ -40,8 +40,11 @@ _rebuild_tensor_v2.__module__ = 'torch._utils'
 _CLASSES = {dtype: _named(name, 'torch') for dtype, name in _STORAGE_TYPES.items()}
 
 
-def torch_save(path, obj, storages: dict | None = None):
-  """Writes `obj` as torch.save does (protocol 2, typed storages as persistent ids) -> path."""
+def torch_save(path, obj, storages: dict | None = None, byteorder: str | None = 'little'):
+  """Writes `obj` as torch.save does (protocol 2, typed storages as persistent ids) -> path.
+
+  byteorder: the `archive/byteorder` member; None leaves it out, as older torch versions did.
+  """
   fake, fake_utils = types.ModuleType('torch'), types.ModuleType('torch._utils')
   for cls in _CLASSES.values():
     setattr(fake, cls.__qualname__, cls)
@@ -61,7 +64,7 @@ def torch_save(path, obj, storages: dict | None = None):
 
   def tensor(array):
     array = np.asarray(array)
-    key = str(len(written))
+    key = next(str(n) for n in range(len(written) + 1) if str(n) not in written)   # a new storage
     written[key] = np.ascontiguousarray(array).reshape(-1)
     stride = tuple(s // array.itemsize for s in np.array(array, order='C').strides)
     return Tensor(key, 0, array.shape, stride)
@@ -103,7 +106,8 @@ def torch_save(path, obj, storages: dict | None = None):
         sys.modules[k] = v
   with zipfile.ZipFile(path, 'w') as zf:
     zf.writestr('archive/data.pkl', buf.getvalue())
-    zf.writestr('archive/byteorder', 'little')
+    if byteorder is not None:
+      zf.writestr('archive/byteorder', byteorder)
     for key, array in written.items():
       zf.writestr(f'archive/data/{key}', array.tobytes())
   return path
