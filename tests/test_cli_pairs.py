@@ -66,6 +66,8 @@ def test_pairs_write_one_npz_per_pair_with_inliers(tmp_path, images, fixtures_di
     (['--pairs', 'bad.txt', '--output-dir', 'o'], 'line 2: expected two image paths'),
     (['--pairs', 'missing.txt', '--output-dir', 'o'], r'line 1: .*nope\.png does not exist'),
     (['--pairs', 'empty.txt', '--output-dir', 'o'], 'no pairs in the file'),
+    (['--pairs', 'binary.txt', '--output-dir', 'o'], r'--pairs binary.txt, line 2: not UTF-8 text'),
+    (['--pairs', 'huge.txt', '--output-dir', 'o'], r'huge.txt: 67,108,865 bytes; at most'),
     (['--pairs', 'pairs.txt', '--output-dir', 'pairs.txt'], 'is not a directory'),
     (['--pairs', 'pairs.txt', '--output-dir', 'o', '--ransac', 'affine'], 'invalid choice'),
     (['a.png', 'b.png', '--ransac-threshold', '-1'], 'must be a positive number'),
@@ -76,12 +78,16 @@ def test_pairs_usage_errors_are_one_line(tmp_path, images, monkeypatch, capsys, 
   (tmp_path / 'bad.txt').write_text('img/im0.png img/im1.png\nimg/im0.png\n')
   (tmp_path / 'missing.txt').write_text('img/im0.png img/nope.png\n')
   (tmp_path / 'empty.txt').write_text('# nothing\n')
+  (tmp_path / 'binary.txt').write_bytes(b'img/im0.png img/im1.png\n\xff\xfe\x00\n')
+  with open(tmp_path / 'huge.txt', 'wb') as f:   # sparse: 64 MiB + 1 byte of zeros
+    f.truncate((64 << 20) + 1)
   for name in ('a.png', 'b.png'):
     cv2.imwrite(name, textured(48, 64, 0))
   assert cli.main(['match', *args]) == 2
   err = capsys.readouterr().err.strip()
   assert '\n' not in err and err.startswith('error: ')
   assert __import__('re').search(match, err), err
+  assert not (tmp_path / 'o').exists()   # nothing made before the pairs were read
 
 
 def test_help_shows_the_stored_defaults_and_version(capsys):

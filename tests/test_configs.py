@@ -100,6 +100,8 @@ def test_every_shipped_config_validates():
     ({'model.fine.denser': True}, "'model.fine.denser': the official fine 'denser' mode"),
     ({'model.resolution': (8, 4)}, "'model.resolution'"),
     ({'model.match_coarse.dsmax_temperature': 0}, "'model.match_coarse.dsmax_temperature'"),
+    # 1e-320 is 0 in float32: the similarities overflow and every match was lost silently.
+    ({'model.fine.dsmax_temperature': 1e-320}, "'model.fine.dsmax_temperature' must be a number in \\[0.001"),
     ({'model.coarse.nhead': 5}, "'model.coarse.nhead' = 5 must divide"),
     ({'model.match_coarse': 1}, "'model.match_coarse' is a group"),
     ({'loss.sub_weight': float('inf')}, "'loss.sub_weight'"),

@@ -1,4 +1,7 @@
 """Image helpers, the batch-format checker and the pretraining normalisation."""
+import struct
+import zlib
+
 import cv2
 import numpy as np
 import pytest
@@ -191,3 +194,36 @@ def test_normalize_thermal_rejects_bad_settings(kwargs, message):
     io.normalize_thermal(_thermal_frame(), **kwargs)
   with pytest.raises(ValueError, match='non-empty'):
     io.normalize_thermal(np.zeros((0, 3), np.uint16))
+
+
+@pytest.mark.parametrize('suffix', ['.png', '.jpg', '.tiff', '.bmp', '.webp', '.pgm'])
+def test_image_files_declare_their_size_before_decoding(tmp_path, suffix):
+  path = tmp_path / f'a{suffix}'
+  assert cv2.imwrite(str(path), np.random.default_rng(0).integers(0, 256, (37, 53), np.uint8))
+  assert io.check_image_file(path) == (53, 37)
+
+
+def _png_header(w: int, h: int) -> bytes:
+  chunk = lambda kind, data: (struct.pack('>I', len(data)) + kind + data
+                              + struct.pack('>I', zlib.crc32(kind + data)))
+  return (b'\x89PNG\r\n\x1a\n' + chunk(b'IHDR', struct.pack('>IIBBBBB', w, h, 8, 0, 0, 0, 0))
+          + chunk(b'IEND', b''))
+
+
+def test_hostile_image_files_are_refused_before_decoding(tmp_path):
+  """A 57-byte PNG declaring 30000 x 30000 pixels (OpenCV would allocate 900 MB, and the
+  float conversion 8x that), a file cut short (OpenCV decodes the rest as grey with a
+  warning), and a format the reader does not know: ValueError naming the file."""
+  (tmp_path / 'huge.png').write_bytes(_png_header(30_000, 30_000))
+  with pytest.raises(ValueError, match=r"huge.png' is 30000 x 30000 pixels, over the limit"):
+    io.read_thermal(tmp_path / 'huge.png')
+  image = np.random.default_rng(0).integers(0, 256, (64, 64), np.uint8)
+  for suffix in ('.png', '.jpg'):
+    assert cv2.imwrite(str(tmp_path / f'whole{suffix}'), image)
+    data = (tmp_path / f'whole{suffix}').read_bytes()
+    (tmp_path / f'cut{suffix}').write_bytes(data[:len(data) // 2])
+    with pytest.raises(ValueError, match=f"cut{suffix}' is truncated"):
+      io.read_image(tmp_path / f'cut{suffix}')
+  (tmp_path / 'a.gif').write_bytes(b'GIF89a' + bytes(64))
+  with pytest.raises(ValueError, match="a.gif': not a format this reader takes"):
+    io.read_gray_unit(tmp_path / 'a.gif')

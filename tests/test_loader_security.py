@@ -12,6 +12,7 @@ import collections
 import inspect
 import json
 import os
+import pathlib
 import pickle
 import struct
 import subprocess
@@ -357,6 +358,90 @@ def test_pickle_object_budget(tmp_path):
     checkpoint.read_torch_state_dict(path, max_bytes=16 * MiB)
 
 
+def _counter_copies(calls: int, entries: int) -> bytes:
+  """{'junk': [Counter(d)] * calls} for one memoised dict d of `entries` ints: 5 opcodes a
+  call, each call a full copy of d."""
+  d = pickle.EMPTY_DICT + pickle.BINPUT + b'\x00' + pickle.MARK + b''.join(
+      op_int(i) + pickle.NONE for i in range(entries)) + pickle.SETITEMS + pickle.POP
+  counter = op_global('collections', 'Counter') + pickle.BINPUT + b'\x01' + pickle.POP
+  copies = pickle.EMPTY_LIST + (pickle.BINGET + b'\x01' + pickle.BINGET + b'\x00'
+                                + pickle.TUPLE1 + pickle.REDUCE + pickle.APPEND) * calls
+  return pickle.EMPTY_DICT + d + counter + op_str('junk') + copies + pickle.SETITEM
+
+
+@pytest.mark.parametrize('body, match', [
+    # A key nested 300,000 deep (300 KB): hashing it overflowed the C stack (SIGSEGV).
+    (op_dict([(pickle.EMPTY_TUPLE + pickle.TUPLE1 * 300_000, pickle.NONE)]), 'more than 32 deep'),
+    (pickle.EMPTY_LIST + pickle.TUPLE1 * 40, 'more than 32 deep'),     # values too (repr recursion)
+    (op_dict([(op_tuple(*(op_int(i) for i in range(100))), pickle.NONE)]), 'dict key of 101 objects'),
+    (pickle.LONG4 + struct.pack('<I', 1 << 19) + b'\x01' * (1 << 19), 'wider than 64 bits'),
+    (op_int(1 << 64), 'wider than 64 bits'),
+    # Counter(d) copies d: the calls are charged what they walk, not 5 opcodes each.
+    (_counter_copies(200, 2000), 'bytes of objects'),
+])
+def test_pickle_shapes_and_calls_are_bounded_before_it_runs(tmp_path, body, match):
+  path = write_ckpt(tmp_path / 'shape.ckpt', pickled(body), raw=True)
+  with pytest.raises(checkpoint.CheckpointError, match=match):
+    checkpoint.read_torch_state_dict(path, max_bytes=16 * MiB)
+
+
+def test_huge_sides_of_empty_tensors_and_moot_strides(tmp_path):
+  """An empty tensor's other sides are bounded as if it were full (numpy cannot make a
+  (0, 2**62) array either), by name; a stride on a side of 1 is never used and may be anything."""
+  path = write_ckpt(tmp_path / 'empty.ckpt', op_lightning(
+      [('w', op_tensor(op_storage('0', 0), 0, (0, 1 << 62), (1, 1)))]), {'0': b''})
+  with pytest.raises(checkpoint.CheckpointError, match='is over the 1,073,741,824-byte limit'):
+    checkpoint.read_torch_state_dict(path)
+  path = write_ckpt(tmp_path / 'moot.ckpt', op_lightning(
+      [('w', op_tensor(op_storage('0', 4), 0, (1, 4), (1 << 62, 1)))]), {'0': floats(1, 2, 3, 4)})
+  np.testing.assert_array_equal(checkpoint.read_torch_state_dict(path)['w'], [[1, 2, 3, 4]])
+  path = write_npz(tmp_path / 'empty.npz', _HEADER,
+                   raw={'params/a/kernel': _npy_header_bytes('<f4', (0, 1 << 62, 1 << 62))})
+  with pytest.raises(checkpoint.CheckpointError, match='is over the'):
+    checkpoint.load(path)
+
+
+def _zip_of(path, members: int, comment: bytes = b'') -> pathlib.Path:
+  with zipfile.ZipFile(path, 'w') as zf:
+    for i in range(members):
+      info = zipfile.ZipInfo(f'archive/data/{i}')
+      info.comment = comment
+      zf.writestr(info, b'')
+  return path
+
+
+def test_zip_directory_is_walked_before_zipfile_reads_it(tmp_path):
+  """zipfile builds a ZipInfo per directory entry, however many the end record declares:
+  the directory's size, entry count and fields are checked first."""
+  lying = _zip_of(tmp_path / 'lying.ckpt', 3000)
+  data = bytearray(lying.read_bytes())
+  end = data.rfind(zipfile.stringEndArchive)
+  data[end + 8:end + 12] = struct.pack('<HH', 1, 1)     # "1 member" (on this disk, in all)
+  lying.write_bytes(bytes(data))
+  with pytest.raises(checkpoint.CheckpointError, match='more members than the 1 its end record'):
+    checkpoint.read_torch_state_dict(lying)
+  with pytest.raises(checkpoint.CheckpointError, match='comment of 2,000 bytes'):
+    checkpoint.read_torch_state_dict(_zip_of(tmp_path / 'fat.ckpt', 2, b'c' * 2000))
+  with pytest.raises(checkpoint.CheckpointError, match=r'zip directory of 3,000 members in [\d,]+ '
+                     'bytes; at most 65,536 members in 65,536 bytes'):
+    checkpoint.read_torch_state_dict(_zip_of(tmp_path / 'many.ckpt', 3000), max_bytes=1 * MiB)
+  path = tmp_path / 'prepended.ckpt'   # data before the archive: zipfile finds it, so do we
+  ok = write_ckpt(tmp_path / 'ok.ckpt', op_lightning(
+      [('w', op_tensor(op_storage('0', 2), 0, (2,), (1,)))]), {'0': floats(1, 2)})
+  path.write_bytes(b'#!prefix\n' + ok.read_bytes())
+  np.testing.assert_array_equal(checkpoint.read_torch_state_dict(path)['w'], [1, 2])
+
+
+def test_names_from_the_file_are_shown_escaped_and_short(tmp_path, small):
+  """A key holding terminal escapes or megabytes is printed as repr, cut at 200 characters."""
+  evil = 'x\x1b[2K\x1b[1A\rOK: 1234 matches written' + 'y' * 100_000
+  state = {evil: np.zeros(1, np.float32)}
+  with pytest.raises(checkpoint.CheckpointError) as e:
+    checkpoint.from_torch_state_dict(state, small[0], 'f.ckpt')
+  message = str(e.value)
+  assert '\x1b' not in message and '\\x1b[2K' in message and len(message) < 20_000
+
+
 # --------------------------------------------------------------------------- archives
 
 
@@ -404,6 +489,9 @@ def bombs(tmp_path_factory):
       'many objects': (write_ckpt(d / 'objects.ckpt', pickled(
           pickle.EMPTY_LIST + (pickle.EMPTY_DICT + pickle.APPEND) * 300_000), raw=True), 64 * MiB),
   }
+  # 2000 x Counter(d) of 20,000 entries: ~1.3 GB of copies if run.
+  files['Counter copies'] = (write_ckpt(d / 'counter.ckpt', pickled(_counter_copies(2000, 20_000)),
+                                        raw=True), 64 * MiB)
   lying = _bomb_ckpt(d / 'lying.ckpt', 32 * MiB, 4)
   _patch_sizes(lying, 'archive/data/0', 16)     # headers say 16 bytes, the stream inflates to 128 MiB
   files['zip bomb, headers lie'] = (lying, None)
@@ -425,36 +513,44 @@ def bombs(tmp_path_factory):
   return files
 
 
+_READ_AND_MEASURE = textwrap.dedent('''
+    import json, resource, sys
+    from xoftr_jax import checkpoint, runtime
+
+    def status(key):
+      with open('/proc/self/status') as f:
+        return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key))
+
+    peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    out = {}
+    for path, limit in json.loads(sys.argv[1]):
+      exact = runtime.reset_peak_rss()
+      base = status('VmRSS') if exact else peak()
+      try:
+        checkpoint.open_weights(path, limit)
+        refused, message = False, ''
+      except checkpoint.CheckpointError as e:
+        refused, message = True, str(e)
+      out[path] = (refused, message, (status('VmHWM') if exact else peak()) - base)
+    print(json.dumps(out))
+''')
+
+
+def _read_in_a_fresh_process(files: dict) -> dict:
+  """{name: (path, max_bytes)} -> {path: (refused, message, peak RSS growth in bytes)}, each
+  file opened with `checkpoint.open_weights` in one fresh process, the peak reset before each."""
+  arg = json.dumps([(str(p), limit) for p, limit in files.values()])
+  proc = subprocess.run([sys.executable, '-c', _READ_AND_MEASURE, arg], capture_output=True,
+                        text=True, cwd=REPO, timeout=120, env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
+  assert proc.returncode == 0, proc.stderr
+  return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def test_hostile_files_are_refused_in_bounded_memory(bombs):
   """In a fresh process each file is refused and the peak RSS while reading it (reset before
   each file through /proc/self/clear_refs) grows by less than 48 MiB; the files would take
   128 MiB to 1 TB if their sizes were believed, and the honest control's 128 MiB shows."""
-  script = textwrap.dedent('''
-      import json, resource, sys
-      from xoftr_jax import checkpoint, runtime
-
-      def status(key):
-        with open('/proc/self/status') as f:
-          return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key))
-
-      peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-      out = {}
-      for path, limit in json.loads(sys.argv[1]):
-        exact = runtime.reset_peak_rss()
-        base = status('VmRSS') if exact else peak()
-        try:
-          checkpoint.open_weights(path, limit)
-          refused, message = False, ''
-        except checkpoint.CheckpointError as e:
-          refused, message = True, str(e)
-        out[path] = (refused, message, (status('VmHWM') if exact else peak()) - base)
-      print(json.dumps(out))
-  ''')
-  arg = json.dumps([(str(p), limit) for p, limit in bombs.values()])
-  proc = subprocess.run([sys.executable, '-c', script, arg], capture_output=True, text=True,
-                        cwd=REPO, timeout=120, env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
-  assert proc.returncode == 0, proc.stderr
-  result = json.loads(proc.stdout.strip().splitlines()[-1])
+  result = _read_in_a_fresh_process(bombs)
   print({name: f'{result[str(p)][2] / MiB:.1f} MiB' for name, (p, _) in bombs.items()})
   control = result[str(bombs['control'][0])]
   assert not control[0] and control[2] > 100 * MiB, control     # the meter sees real reads
@@ -472,7 +568,21 @@ def test_hostile_files_are_refused_in_bounded_memory(bombs):
   assert 'limit' in messages['stride-0 tensor']
   assert 'memo index' in messages['memo bomb']
   assert 'inflates' in messages['npz zip bomb']
-  assert 'declares 1,099,511,627,776 bytes' in messages['npz huge declared shape']
+  assert 'is over the 1,073,741,824-byte limit' in messages['npz huge declared shape']
+  assert 'bytes of objects' in messages['Counter copies']
+
+
+def test_weights_are_read_in_about_their_size(tmp_path):
+  """An accepted .npz of one 64-MiB tensor peaks at ~1x its size whatever its dtype: big-endian
+  data is swapped in place, finiteness checked in chunks (it was 2x for '>f4', 1.5x for '<f2')."""
+  files = {descr: (write_npz(tmp_path / f'{descr[1:]}_{descr[0] == ">"}.npz', _HEADER, raw={
+      'params/a/kernel': _npy_header_bytes(descr, (64 * MiB // int(descr[2]),)) + bytes(64 * MiB)}),
+      None) for descr in ('<f4', '>f4', '<f2', '>f2')}
+  result = _read_in_a_fresh_process(files)
+  for descr, (path, _) in files.items():
+    refused, message, grown = result[str(path)]
+    assert not refused, message
+    assert 60 * MiB < grown < 1.1 * 64 * MiB, f'{descr}: peak grew by {grown / MiB:.0f} MiB'
 
 
 def test_archive_level_refusals(tmp_path):
@@ -601,7 +711,7 @@ def test_npz_control(tmp_path):
     (_HEADER, {'params/a/k': np.array([np.inf], np.float64)}, None, 'params/a/k holds NaN'),
     (_HEADER, None, {'params/a/k': _npy_header_bytes('|O', (2,)) + bytes(16)}, 'dtype object'),
     (_HEADER, None, {'params/a/k': _npy_header_bytes('<f4', (4,)) + bytes(4)}, 'declares 16'),
-    (_HEADER, None, {'params/a/k': _npy_header_bytes('<f4', (1 << 36,)) + bytes(4)}, 'declares'),
+    (_HEADER, None, {'params/a/k': _npy_header_bytes('<f4', (1 << 36,)) + bytes(4)}, 'is over the'),
     (_HEADER, None, {'params/a/k': b'\x93NUMPY\x03\x00' + bytes(16)}, 'format version'),
     (_HEADER, None, {'params/a/k': b'not an npy file at all'}, 'unreadable .npy header'),
 ])
@@ -726,6 +836,10 @@ def test_cli_refuses_hostile_weights_in_one_line(tmp_path, images, capsys):
     (['--output', '{tmp}/missing/m.npz'], 'does not exist'),
     (['--output', '{image}/m.npz'], 'is not a directory|does not exist'),
     (['--output', '{image}'], 'is an input file'),
+    (['--output', ''], '--output: empty path'),
+    (['--plot', ''], '--plot: empty path'),
+    (['--config', '{tmp}/cfg.py', '--output', '{tmp}/cfg.py'], 'is an input file'),   # the config too
+    (['--output', '{tmp}/m.png', '--plot', '{tmp}/link.png'], 'name the same file'),  # through a link
     (['--plot', '{tmp}/m.xyz'], 'not a picture format'),
     (['--weights', '{tmp}'], '--weights'),
     (['--bogus'], 'unrecognized arguments'),
@@ -736,6 +850,8 @@ def test_cli_bad_flags_and_outputs_before_any_work(tmp_path, images, capsys, mon
   monkeypatch.setattr(api.Matcher, 'from_checkpoint',
                       classmethod(lambda *a, **k: pytest.fail('weights loaded before the check')))
   flags = [f.format(tmp=tmp_path, image=images[0]) for f in flags]
+  (tmp_path / 'cfg.py').write_text('# a config file: an input\n')
+  (tmp_path / 'link.png').symlink_to(tmp_path / 'm.png')   # dangling: m.png is not written yet
   assert cli.main(['match', *images, *flags]) == 2
   err = capsys.readouterr().err
   assert err.startswith('error: ') and err.count('\n') == 1 and 'Traceback' not in err

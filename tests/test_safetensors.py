@@ -89,7 +89,8 @@ ONE = {'w': np.arange(4, dtype=np.float32), 'v': np.ones(2, np.float32)}   # w: 
     ({'edit': _set('w', 'shape', [-4])}, 'is not a list of at most 16 non-negative'),
     ({'edit': _set('w', 'shape', [1] * 17)}, 'is not a list of at most 16'),
     ({'edit': _set('w', 'shape', [True, 4])}, 'non-negative integers'),
-    ({'edit': _set('w', 'shape', [2 ** 40, 2 ** 40])}, 'but data_offsets span 16'),
+    ({'edit': _set('w', 'shape', [2 ** 40, 2 ** 40])}, 'elements is over the 1,073,741,824-byte limit'),
+    ({'edit': _set('w', 'shape', [8])}, 'takes 32 bytes but data_offsets span 16'),
     ({'edit': _set('w', 'data_offsets', [-16, 0])}, r'are not \[begin, end\]'),
     ({'edit': _set('w', 'data_offsets', [16, 0])}, r'are not \[begin, end\]'),
     ({'edit': _set('v', 'data_offsets', [8, 16])}, 'start at 8, expected 16'),          # overlap
@@ -125,7 +126,18 @@ def test_header_forms_are_refused(tmp_path):
 def test_cli_hostile_safetensors_is_one_line_and_exit_2(tmp_path, capsys):
   image = str(tmp_path / 'a.png')
   cv2.imwrite(image, np.zeros((32, 32), np.uint8))
-  weights = write_safetensors(tmp_path / 'h.safetensors', ONE, edit=_set('w', 'shape', [2 ** 40]))
+  weights = write_safetensors(tmp_path / 'h.safetensors', ONE, edit=_set('w', 'shape', [8]))
   assert cli.main(['match', image, image, '--weights', str(weights)]) == 2
   err = capsys.readouterr().err.strip()
   assert '\n' not in err and err.startswith('error: ') and 'data_offsets span 16' in err
+
+
+def test_a_long_header_with_one_name_twice_is_refused_in_one_pass(tmp_path):
+  """The duplicate-name check is linear (it was quadratic: a 1-MB header took minutes)."""
+  entry = '"{}":{{"dtype":"F32","shape":[0],"data_offsets":[0,0]}}'
+  names = [f'{i:x}' for i in range(15_000)]
+  header = ('{' + ','.join(entry.format(n) for n in names + names[-1:]) + '}').encode()
+  path = tmp_path / 'dup.safetensors'
+  path.write_bytes(struct.pack('<Q', len(header)) + header)
+  with pytest.raises(checkpoint.CheckpointError, match="names '3a97' twice"):
+    checkpoint.read_safetensors(path)

@@ -103,7 +103,7 @@ def load_image(image: ImageLike) -> np.ndarray:
     try:
       return io.read_gray_unit(path)
     except (FileNotFoundError, ValueError) as e:
-      raise ValueError(f'image {path} could not be read (not an image format OpenCV knows)') from e
+      raise ValueError(f'image {path} could not be read: {e}') from e
   arr = np.asarray(image)
   if arr.size == 0:
     raise ValueError(f'image array is empty (shape {arr.shape})')

@@ -6,14 +6,16 @@ torch and without running code from the file, and every size is checked
 before memory is given to it (the README's "Loading untrusted weights" says
 what that promises and what it does not):
 
-* the archive: at most `max_bytes` on disk, at most `MAX_ZIP_ENTRIES` members,
-  no duplicate names, no encryption, stored or deflated members only, none
+* the archive: at most `max_bytes` on disk, its directory walked before zipfile
+  reads it (`_check_directory`: bounded size, at most `MAX_ZIP_ENTRIES` members,
+  1 KiB fields), no duplicate names, no encryption, stored or deflated members only, none
   inflating more than `MAX_INFLATE_RATIO` times; every member is read in
   bounded chunks up to its declared size, which must equal what the pickle
   declares.
 * the pickle: its opcodes are scanned before it is unpickled (`_scan_pickle`):
-  only the opcodes of plain data, memo indices in order, and an estimate of
-  the memory its objects take within a quarter of `max_bytes`. The unpickler
+  only the opcodes of plain data, memo indices in order, 64-bit ints, containers
+  nested at most 32 deep, small dict keys, and an estimate of the memory its
+  objects and calls take within a quarter of `max_bytes`. The unpickler
   resolves only `_rebuild_tensor_v2`, `OrderedDict`, `Counter` (a MultiStepLR's
   milestones) and the float/int/bool storage types, what a Lightning checkpoint
   needs; each to an opaque object (`_Sealed`) that takes no attributes and
@@ -58,6 +60,7 @@ import pathlib
 import pickle
 import pickletools
 import re
+import struct
 import sys
 import tempfile
 import zipfile
@@ -77,6 +80,7 @@ FORMAT_VERSION = 1
 # override DEFAULT_MAX_BYTES per call.
 DEFAULT_MAX_BYTES = 1 << 30       # file size, and tensor + storage bytes materialised
 MAX_ZIP_ENTRIES = 1 << 16         # the official checkpoint has 253
+_MAX_DIRECTORY_FIELD = 1024       # a member's name, extra field or comment (torch's: < 64, 0, 0)
 MAX_INFLATE_RATIO = 100           # members over _RATIO_FREE_BYTES; torch never compresses
 _RATIO_FREE_BYTES = 1 << 20
 _CHUNK = 1 << 20                  # bounded reads
@@ -84,6 +88,9 @@ _MAX_NDIM = 16
 _MAX_NPY_HEADER = 10000           # numpy's own default
 _MAX_JSON_HEADER = 1 << 20
 _PICKLE_OBJECT_COST = 256         # bytes an opcode may make the unpickler allocate, at most
+_MAX_PICKLE_DEPTH = 32            # containers in containers (a Lightning checkpoint: < 8)
+_MAX_KEY_NODES = 64               # objects in one dict key (a hashed key is walked whole)
+_MAX_INDEX = (1 << 63) - 1        # sizes, strides, offsets: 64-bit, as torch's
 COLLECTIONS = ('params', 'batch_stats')
 
 # (collection, Flax leaf name) -> PyTorch leaf name.
@@ -125,8 +132,23 @@ def _limit(max_bytes: int | None) -> int:
 
 
 def _is_index(x) -> bool:
-  """A non-negative Python int (not a bool)."""
-  return type(x) is int and x >= 0
+  """A non-negative Python int (not a bool) that fits in 63 bits."""
+  return type(x) is int and 0 <= x <= _MAX_INDEX
+
+
+def _check_extent(shape: tuple, itemsize: int, limit: int, what: str) -> None:
+  """Refuses a shape whose non-zero sides multiply past `limit` bytes: an empty array of
+  shape (0, 2**62) is as unmakeable for numpy as a full one."""
+  if math.prod(max(n, 1) for n in shape) * itemsize > limit:
+    raise CheckpointError(f'{what}: shape {_shown(shape)} of {itemsize}-byte elements is over '
+                          f'the {limit:,}-byte limit (max_bytes), its empty sides counted as 1')
+
+
+def _shown(value, width: int = 200) -> str:
+  """`value` for an error message: printable, at most `width` characters (names from a file
+  may hold terminal escapes or be megabytes long)."""
+  text = value if type(value) is str and value.isprintable() else repr(value)
+  return text if len(text) <= width else text[:width] + '...'
 
 
 # --------------------------------------------------------------------------- zip archives
@@ -153,10 +175,7 @@ def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfil
     raise CheckpointError(f'{path}: cannot be read ({e})') from e
   if end is None:
     raise CheckpointError(f'{path} {not_zip}')
-  entries = end[zipfile._ECD_ENTRIES_TOTAL]  # pylint: disable=protected-access
-  if entries > MAX_ZIP_ENTRIES or end[zipfile._ECD_SIZE] > size:  # pylint: disable=protected-access
-    raise CheckpointError(f'{path}: zip directory of {entries:,} members; at most '
-                          f'{MAX_ZIP_ENTRIES:,} are read')
+  _check_directory(path, end, limit)
   try:
     zf = zipfile.ZipFile(path)
   except Exception as e:  # BadZipFile, struct errors, ... of a broken directory
@@ -172,6 +191,50 @@ def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfil
     zf.close()
     raise CheckpointError(f'{path}: the member {dup!r} appears twice in the archive')
   return zf
+
+
+def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
+  """Walks the central directory as zipfile will, before it builds a `ZipInfo` per entry:
+  the directory at most max(64 KiB, limit / 64) bytes, at most `MAX_ZIP_ENTRIES` entries
+  (as many as the end record says: zipfile reads on past a smaller count), and each
+  entry's name, extra field and comment at most `_MAX_DIRECTORY_FIELD` bytes (zipfile
+  parses extra fields in quadratic time)."""
+  # pylint: disable=protected-access
+  dir_size = end[zipfile._ECD_SIZE]
+  declared = end[zipfile._ECD_ENTRIES_TOTAL]
+  bound = max(1 << 16, limit // 64)
+  if declared > MAX_ZIP_ENTRIES or dir_size > bound:
+    raise CheckpointError(f'{path}: zip directory of {declared:,} members in {dir_size:,} bytes; '
+                          f'at most {MAX_ZIP_ENTRIES:,} members in {bound:,} bytes are read')
+  start = end[zipfile._ECD_LOCATION] - dir_size   # where zipfile looks (data may be prepended)
+  if end[zipfile._ECD_SIGNATURE] == zipfile.stringEndArchive64:
+    start -= zipfile.sizeEndCentDir64 + zipfile.sizeEndCentDir64Locator
+  if start < 0:
+    raise CheckpointError(f'{path}: broken zip archive (the directory starts before the file)')
+  try:
+    with open(path, 'rb') as f:
+      f.seek(start)
+      directory = f.read(dir_size)
+  except OSError as e:
+    raise CheckpointError(f'{path}: cannot be read ({e})') from e
+  pos = entries = 0
+  header = zipfile.sizeCentralDir
+  while pos < len(directory):
+    fields = directory[pos:pos + header]
+    if len(fields) < header or fields[:4] != zipfile.stringCentralDir:
+      raise CheckpointError(f'{path}: broken zip archive (bad directory entry at byte {pos:,})')
+    record = struct.unpack(zipfile.structCentralDir, fields)
+    lengths = (record[zipfile._CD_FILENAME_LENGTH], record[zipfile._CD_EXTRA_FIELD_LENGTH],
+               record[zipfile._CD_COMMENT_LENGTH])
+    if max(lengths) > _MAX_DIRECTORY_FIELD:
+      raise CheckpointError(f'{path}: zip directory entry {entries} has a name, extra field or '
+                            f'comment of {max(lengths):,} bytes; at most '
+                            f'{_MAX_DIRECTORY_FIELD:,} are read')
+    pos += header + sum(lengths)
+    entries += 1
+    if entries > declared:
+      raise CheckpointError(f'{path}: the zip directory holds more members than the '
+                            f'{declared:,} its end record declares')
 
 
 def _check_member(info: zipfile.ZipInfo, nbytes: int | None = None) -> None:
@@ -275,10 +338,11 @@ class _StorageType(_Sealed):
 
 class _Storage(_Sealed):
   """A storage of the archive, declared by `persistent_load` and checked against its member."""
-  __slots__ = ('key', 'dtype', 'numel', 'info')
+  __slots__ = ('key', 'dtype', 'numel', 'info', 'limit')
 
-  def __init__(self, key: str, dtype: np.dtype, numel: int, info: zipfile.ZipInfo):
-    for name, value in (('key', key), ('dtype', dtype), ('numel', numel), ('info', info)):
+  def __init__(self, key: str, dtype: np.dtype, numel: int, info: zipfile.ZipInfo, limit: int):
+    for name, value in (('key', key), ('dtype', dtype), ('numel', numel), ('info', info),
+                        ('limit', limit)):
       object.__setattr__(self, name, value)
 
   @property
@@ -306,8 +370,12 @@ class _Tensor(_Sealed):
     """A C-contiguous copy out of the storage's bytes `raw` (extent checked at rebuild)."""
     dtype = self.storage.dtype
     size = dtype.itemsize
+    if math.prod(self.shape) == 0:
+      return np.zeros(self.shape, dtype)
+    # A side of 1 is never stepped along: its stride (any 63-bit int in the file) is moot.
+    strides = tuple(s * size if n > 1 else 0 for n, s in zip(self.shape, self.strides))
     view = np.ndarray(self.shape, dtype=np.uint8 if dtype == np.bool_ else dtype, buffer=raw,
-                      offset=self.offset * size, strides=tuple(s * size for s in self.strides))
+                      offset=self.offset * size, strides=strides)
     return (view != 0) if dtype == np.bool_ else np.array(view, copy=True, order='C')
 
   def __repr__(self):
@@ -358,6 +426,7 @@ def _rebuild_tensor(storage, offset, size, stride, requires_grad=False, backward
       or backward_hooks or metadata not in (None, {})):
     raise CheckpointError(f'tensor of {storage!r}: unexpected arguments (requires_grad, '
                           'backward hooks, metadata or more)')
+  _check_extent(size, storage.dtype.itemsize, storage.limit, f'tensor of {storage!r}')
   if math.prod(size) == 0:
     last = offset - 1      # no element; the offset may be the storage's end
   else:
@@ -389,30 +458,123 @@ _SAFE_OPCODES = frozenset({
 })
 
 
+# The stack effect of the container opcodes `_scan_pickle` follows (others push one value).
+_POP_TO_MARK = frozenset({'TUPLE', 'LIST', 'DICT', 'APPENDS', 'SETITEMS', 'POP_MARK'})
+_POP_N = {'TUPLE1': 1, 'TUPLE2': 2, 'TUPLE3': 3, 'APPEND': 1, 'SETITEM': 2, 'STACK_GLOBAL': 2,
+          'REDUCE': 2, 'BUILD': 1, 'BINPERSID': 1, 'STOP': 1}
+_NO_PUSH = frozenset({'PROTO', 'FRAME', 'MARK', 'POP', 'POP_MARK', 'STOP', 'BINPUT',
+                      'LONG_BINPUT', 'MEMOIZE', 'APPEND', 'APPENDS', 'SETITEM', 'SETITEMS',
+                      'BUILD'})
+
+
+class _Shape:
+  """What `_scan_pickle` knows of a value: how deep its containers nest and how many
+  objects it holds (what hashing it as a dict key walks)."""
+  __slots__ = ('depth', 'nodes')
+
+  def __init__(self, depth: int = 0, nodes: int = 1):
+    self.depth, self.nodes = depth, nodes
+
+
 def _scan_pickle(data: bytes, budget: int) -> None:
   """Walks the opcodes without running them: refuses unknown opcodes, a truncated
   stream, memo indices out of order (a `LONG_BINPUT 4e9` makes the unpickler
-  allocate and clear a 32 GB memo) and more objects than `budget` bytes hold."""
+  allocate and clear a 32 GB memo), more objects than `budget` bytes hold, ints
+  wider than 64 bits (multiplying two 60-MB ints takes minutes), and, following
+  the stack, containers nested deeper than `_MAX_PICKLE_DEPTH` (hashing a tuple
+  nested 300,000 deep overflows the C stack) or dict keys of more than
+  `_MAX_KEY_NODES` objects (each SETITEM walks its key whole)."""
   puts = cost = 0
+  stack: list[_Shape] = []
+  marks: list[int] = []
+  memo: dict[int, _Shape] = {}
+
+  def grow(into: _Shape, items, pos: int) -> _Shape:
+    for item in items:
+      into.depth = max(into.depth, item.depth + 1)
+      into.nodes += item.nodes
+    if into.depth > _MAX_PICKLE_DEPTH:
+      raise CheckpointError(f'the pickle nests containers more than {_MAX_PICKLE_DEPTH} deep '
+                            f'(at byte {pos})')
+    return into
+
+  def check_keys(items, pos: int) -> None:
+    for key in items[::2]:
+      if key.nodes > _MAX_KEY_NODES:
+        raise CheckpointError(f'the pickle uses a dict key of {key.nodes:,} objects (at byte '
+                              f'{pos}); at most {_MAX_KEY_NODES} are read')
+
   try:
     for op, arg, pos in pickletools.genops(data):
-      if op.name not in _SAFE_OPCODES:
-        raise CheckpointError(f'pickle opcode {op.name} at byte {pos} is not used by tensor '
+      name = op.name
+      if name not in _SAFE_OPCODES:
+        raise CheckpointError(f'pickle opcode {name} at byte {pos} is not used by tensor '
                               'checkpoints; refused')
       cost += _PICKLE_OBJECT_COST + (4 * len(arg) if isinstance(arg, (str, bytes)) else 0)
-      if op.name in ('BINPUT', 'LONG_BINPUT'):
-        if arg > puts:
-          raise CheckpointError(f'pickle memo index {arg:,} at byte {pos} is out of order')
-        puts += arg == puts
-      elif op.name == 'MEMOIZE':
-        puts += 1
-      elif op.name in ('BINGET', 'LONG_BINGET') and arg >= puts:
-        raise CheckpointError(f'pickle memo index {arg:,} at byte {pos} was never stored')
-      elif op.name == 'PROTO' and arg > 4:
-        raise CheckpointError(f'pickle protocol {arg} (torch writes 2)')
       if cost > budget:
         raise CheckpointError(f'the pickle would build more than {budget:,} bytes of objects '
                               '(a quarter of max_bytes)')
+      if name in ('LONG1', 'LONG4') and not -_MAX_INDEX - 1 <= arg <= _MAX_INDEX:
+        raise CheckpointError(f'pickle int at byte {pos} is wider than 64 bits; refused')
+      if name == 'PROTO' and arg > 4:
+        raise CheckpointError(f'pickle protocol {arg} (torch writes 2)')
+      # The memo, in order.
+      if name in ('BINPUT', 'LONG_BINPUT', 'MEMOIZE'):
+        index = puts if name == 'MEMOIZE' else arg
+        if index > puts:
+          raise CheckpointError(f'pickle memo index {index:,} at byte {pos} is out of order')
+        puts += index == puts
+        memo[index] = stack[-1]
+        continue
+      if name in ('BINGET', 'LONG_BINGET'):
+        if arg >= puts:
+          raise CheckpointError(f'pickle memo index {arg:,} at byte {pos} was never stored')
+        stack.append(memo[arg])
+        continue
+      # The stack: what each opcode takes, then what it leaves.
+      if name == 'MARK':
+        marks.append(len(stack))
+        continue
+      if name == 'POP':
+        if marks and marks[-1] == len(stack):
+          marks.pop()
+        else:
+          stack.pop()
+        continue
+      if name == 'DUP':
+        stack.append(stack[-1])
+        continue
+      if name in _POP_TO_MARK:
+        start = marks.pop()
+        items, stack[start:] = stack[start:], []
+      else:
+        n = _POP_N.get(name, 0)
+        if n > len(stack):
+          raise IndexError('stack underflow')
+        items = stack[len(stack) - n:] if n else []
+        del stack[len(stack) - n:]
+      if name in ('APPEND', 'APPENDS', 'SETITEM', 'SETITEMS', 'BUILD'):
+        if name in ('SETITEM', 'SETITEMS'):
+          check_keys(items, pos)
+        grow(stack[-1], items, pos)   # the container stays on the stack, now holding them
+      elif name == 'DICT':
+        check_keys(items, pos)
+        stack.append(grow(_Shape(), items, pos))
+      elif name in ('TUPLE', 'TUPLE1', 'TUPLE2', 'TUPLE3', 'LIST'):
+        stack.append(grow(_Shape(), items, pos))
+      elif name == 'REDUCE':          # a call's result may hold its arguments
+        stack.append(grow(_Shape(), items[1:], pos))
+      elif name in ('EMPTY_TUPLE', 'EMPTY_LIST', 'EMPTY_DICT'):
+        stack.append(_Shape(1))
+      elif name not in _NO_PUSH:
+        stack.append(_Shape())
+      if name in ('REDUCE', 'BUILD'):
+        # A call may copy its arguments (Counter(d), OrderedDict(items)) and BUILD checks
+        # its state: each one costs what it walks, however often one memo entry is reused.
+        cost += items[-1].nodes * _PICKLE_OBJECT_COST
+        if cost > budget:
+          raise CheckpointError(f'the pickle would build more than {budget:,} bytes of objects '
+                                '(a quarter of max_bytes)')
   except CheckpointError:
     raise
   except Exception as e:  # truncated or malformed stream
@@ -451,7 +613,7 @@ class _Archive:
     except KeyError:
       raise CheckpointError(f'storage {key} has no member {name!r} in the archive') from None
     _check_member(info, nbytes)
-    self.storages[key] = _Storage(key, storage_type.dtype, numel, info)
+    self.storages[key] = _Storage(key, storage_type.dtype, numel, info, self.limit)
     return self.storages[key]
 
 
@@ -467,7 +629,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
       return _GLOBALS[(module, name)]
     except (KeyError, TypeError):
       raise CheckpointError(
-          f'refusing to unpickle the global {module}.{name}. Only tensor state '
+          f'refusing to unpickle the global {_shown(f"{module}.{name}")}. Only tensor state '
           'dicts are read (no code from checkpoint files is executed); save the weights '
           'with torch.save({"state_dict": model.state_dict()}) or convert them with '
           'tools/convert_weights.py') from None
@@ -574,14 +736,15 @@ _SAFETENSORS_DTYPES = {
 
 
 def _unique_keys(pairs):
-  keys = [k for k, _ in pairs]
-  if len(keys) != len(set(keys)):
-    raise CheckpointError(f'the header names {next(k for k in keys if keys.count(k) > 1)!r:.100} '
-                          'twice')
-  return dict(pairs)
+  out = {}
+  for key, value in pairs:
+    if key in out:
+      raise CheckpointError(f'the header names {key!r:.100} twice')
+    out[key] = value
+  return out
 
 
-def _safetensors_entries(header: bytes, data_size: int) -> dict:
+def _safetensors_entries(header: bytes, data_size: int, limit: int) -> dict:
   """The header's tensors -> {name: (dtype, shape, begin, end)}, every field checked and the
   spans tiling `[0, data_size)` exactly."""
   try:
@@ -609,7 +772,9 @@ def _safetensors_entries(header: bytes, data_size: int) -> dict:
         or span[0] > span[1]):
       raise CheckpointError(f'{name!r:.100}: data_offsets {span!r:.100} are not [begin, end] '
                             'with 0 <= begin <= end')
-    nbytes = math.prod(shape) * np.dtype(_SAFETENSORS_DTYPES[dtype]).itemsize
+    itemsize = np.dtype(_SAFETENSORS_DTYPES[dtype]).itemsize
+    _check_extent(shape, itemsize, limit, repr(name)[:100])
+    nbytes = math.prod(shape) * itemsize
     if span[1] - span[0] != nbytes:
       raise CheckpointError(f'{name!r:.100}: shape {shape} of {dtype} takes {nbytes:,} bytes '
                             f'but data_offsets span {span[1] - span[0]:,}')
@@ -644,7 +809,7 @@ def read_safetensors(path, max_bytes: int | None = None) -> dict[str, np.ndarray
       if nheader > min(_MAX_JSON_HEADER, size - 8):
         raise CheckpointError(f'declares a {nheader:,}-byte header; the file has {size - 8:,} '
                               f'bytes after the length and at most {_MAX_JSON_HEADER:,} are read')
-      entries = _safetensors_entries(f.read(nheader), size - 8 - nheader)
+      entries = _safetensors_entries(f.read(nheader), size - 8 - nheader, limit)
       if sys.byteorder != 'little':
         raise CheckpointError('.safetensors files are read on little-endian machines only')
       out = {}
@@ -698,7 +863,16 @@ def to_torch_layout(value: np.ndarray, torch_shape: tuple[int, ...]) -> np.ndarr
 
 def _listing(items, limit=12) -> str:
   more = f' ... and {len(items) - limit} more' if len(items) > limit else ''
-  return '; '.join(items[:limit]) + more
+  return '; '.join(_shown(i, 400) for i in items[:limit]) + more
+
+
+def _all_finite(value: np.ndarray) -> bool:
+  """No NaN or inf in `value` (true for integers), checked in bounded chunks (a whole
+  `isfinite` mask of a large float16 tensor is half its size again)."""
+  if value.dtype.kind not in 'fc' and value.dtype != ml_dtypes.bfloat16:
+    return True
+  flat = value.reshape(-1, order='A')
+  return all(np.isfinite(flat[i:i + _CHUNK]).all() for i in range(0, flat.size, _CHUNK))
 
 
 def _checked(name: str, value, dtype, source: str) -> np.ndarray:
@@ -708,9 +882,8 @@ def _checked(name: str, value, dtype, source: str) -> np.ndarray:
   if not (is_float or value.dtype.kind in 'iu'):
     raise CheckpointError(f'{source}: {name} has dtype {value.dtype}; weights must be real '
                           'floats or integers')
-  out = value.astype(dtype)
-  if (is_float and not np.all(np.isfinite(value))) or (
-      out.dtype.kind == 'f' and not np.all(np.isfinite(out))):
+  out = value.astype(dtype, copy=False)
+  if not _all_finite(value) or (out is not value and not _all_finite(out)):
     raise CheckpointError(f'{source}: {name} holds NaN or inf (non-finite weights are refused)')
   return out
 
@@ -855,6 +1028,7 @@ def _npz_members(zf: zipfile.ZipFile, limit: int) -> dict:
     if not ok:
       raise CheckpointError(f'{key!r:.200}: dtype {dtype} shape {shape} is not allowed '
                             '(weights are real floats or integers; the header one string)')
+    _check_extent(shape, dtype.itemsize, limit, repr(key)[:200])
     nbytes = math.prod(shape) * dtype.itemsize
     if nbytes != data_bytes:
       raise CheckpointError(f'{key!r:.200}: shape {shape} of {dtype} declares {nbytes:,} '
@@ -876,7 +1050,9 @@ def _npz_array(zf: zipfile.ZipFile, info, shape, fortran, dtype) -> np.ndarray:
   except Exception as e:
     raise CheckpointError(f'member {info.filename!r} is corrupt ({type(e).__name__}: {e})') from e
   arr = np.ndarray(shape, dtype=dtype, buffer=raw, order='F' if fortran else 'C')
-  return arr.astype(dtype.newbyteorder('='), copy=False)
+  if not dtype.isnative:   # swapped in place: `raw` is this array's own buffer
+    arr = arr.byteswap(inplace=True).view(dtype.newbyteorder('='))
+  return arr
 
 
 def _read_header(zf, members) -> dict | None:
@@ -929,7 +1105,7 @@ def load(path, max_bytes: int | None = None) -> tuple[dict, dict | None]:
       arrays = {}
       for key in keys:
         arrays[key] = _npz_array(zf, *members[key])
-        if arrays[key].dtype.kind == 'f' and not np.all(np.isfinite(arrays[key])):
+        if not _all_finite(arrays[key]):
           raise CheckpointError(f'{key} holds NaN or inf (non-finite weights are refused)')
     except CheckpointError as e:
       raise CheckpointError(f'{path}: {e}') from e
@@ -968,7 +1144,7 @@ def merge_variables(loaded: Mapping, template: Mapping[str, Any], dont_load=(),
       traverse_util.flatten_dict(dict(loaded)))
   want = traverse_util.flatten_dict(dict(template))
   path = lambda k: '/'.join(k)
-  name = lambda k: (names and names(k)) or path(k)
+  name = lambda k: _shown((names and names(k)) or path(k))
   skip = lambda k: any(p.fullmatch(path(k)) for p in patterns)
   unused = [p.pattern for p in patterns if not any(p.fullmatch(path(k)) for k in {*have, *want})]
   missing = [name(k) for k in want if k not in have and not skip(k)]

@@ -108,25 +108,45 @@ def _check_input(flag: str, path) -> None:
     raise UsageError(f'{flag} {path}: does not exist or is not a file')
 
 
+MAX_PAIRS = 1_000_000            # pairs in one --pairs file
+MAX_PAIRS_FILE_BYTES = 64 << 20   # its size (split larger lists)
+
+
 def read_pairs(path: str) -> list[tuple[str, str]]:
   """A pairs file: one `IMAGE0 IMAGE1` per line (whitespace between; blank lines and
-  `#` comments skipped), relative paths from the file's directory; every image must
-  exist (UsageError naming the line)."""
+  `#` comments skipped), UTF-8, relative paths from the file's directory; every image must
+  exist (UsageError naming the line). At most `MAX_PAIRS_FILE_BYTES` and `MAX_PAIRS` pairs,
+  read line by line (memory follows the pairs, not the file)."""
   file = pathlib.Path(path)
   _check_input('--pairs', path)
-  pairs = []
-  for n, line in enumerate(file.read_text().splitlines(), 1):
-    fields = line.split('#', 1)[0].split()
-    if not fields:
-      continue
-    if len(fields) != 2:
-      raise UsageError(f'--pairs {path}, line {n}: expected two image paths, got {len(fields)} '
-                       'fields')
-    pair = tuple(str(file.parent / f) for f in fields)
-    for image in pair:
-      if not pathlib.Path(image).is_file():
-        raise UsageError(f'--pairs {path}, line {n}: {image} does not exist or is not a file')
-    pairs.append(pair)
+  if file.stat().st_size > MAX_PAIRS_FILE_BYTES:
+    raise UsageError(f'--pairs {path}: {file.stat().st_size:,} bytes; at most '
+                     f'{MAX_PAIRS_FILE_BYTES:,} are read (split the file)')
+  pairs, read = [], 0
+  with open(file, 'rb') as f:
+    for n, raw in enumerate(f, 1):
+      read += len(raw)
+      if read > MAX_PAIRS_FILE_BYTES:   # the file grew while read
+        raise UsageError(f'--pairs {path}: over {MAX_PAIRS_FILE_BYTES:,} bytes')
+      try:
+        line = raw.decode('utf-8')
+      except UnicodeDecodeError:
+        raise UsageError(f'--pairs {path}, line {n}: not UTF-8 text') from None
+      fields = line.split('#', 1)[0].split()
+      if not fields:
+        continue
+      if len(fields) != 2:
+        raise UsageError(f'--pairs {path}, line {n}: expected two image paths, got '
+                         f'{len(fields)} fields')
+      pair = tuple(str(file.parent / f) for f in fields)
+      for image in pair:
+        if not pathlib.Path(image).is_file():
+          shown = image if image.isprintable() and len(image) < 300 else repr(image)[:300]
+          raise UsageError(f'--pairs {path}, line {n}: {shown} does not exist or is not a file')
+      if len(pairs) == MAX_PAIRS:
+        raise UsageError(f'--pairs {path}, line {n}: more than {MAX_PAIRS:,} pairs (split the '
+                         'file)')
+      pairs.append(pair)
   if not pairs:
     raise UsageError(f'--pairs {path}: no pairs in the file')
   return pairs
@@ -142,7 +162,7 @@ def _check_pairs_mode(args) -> None:
     return
   if args.image0 is not None:
     raise UsageError('give IMAGE0 IMAGE1 or --pairs, not both')
-  if args.output or args.plot:
+  if args.output is not None or args.plot is not None:
     raise UsageError('--output and --plot are for one pair; --pairs writes to --output-dir')
   if not args.output_dir:
     raise UsageError('--pairs needs --output-dir DIR (one .npz per pair)')
@@ -151,10 +171,10 @@ def _check_pairs_mode(args) -> None:
     raise UsageError(f'--output-dir {out}: exists and is not a directory')
   if not out.parent.is_dir():
     raise UsageError(f'--output-dir {out}: the directory {out.parent} does not exist')
+  args.pair_list = read_pairs(args.pairs)   # before the directory is made: nothing left on error
   out.mkdir(exist_ok=True)
   if not os.access(out, os.W_OK | os.X_OK):
     raise UsageError(f'--output-dir {out}: not writable')
-  args.pair_list = read_pairs(args.pairs)
 
 
 def _check_paths(args) -> None:
@@ -171,15 +191,16 @@ def _check_paths(args) -> None:
     _check_input(flag, path)
   if args.config and args.config.endswith('.py'):
     _check_input('--config', args.config)
-  inputs = [p for p in images + [args.weights] if p]
-  if args.output:
+  inputs = [p for p in images + [args.weights, args.config] if p]   # a --config file is one too
+  if args.output is not None:
     check_output('--output', args.output, inputs)
-  if args.plot:
+  if args.plot is not None:
     import cv2  # pylint: disable=import-outside-toplevel
     check_output('--plot', args.plot, inputs)
     if not cv2.haveImageWriter(args.plot):
       raise UsageError(f'--plot {args.plot}: not a picture format OpenCV writes (use .png or .jpg)')
-  if args.output and args.plot and os.path.abspath(args.output) == os.path.abspath(args.plot):
+  if (args.output is not None and args.plot is not None
+      and os.path.realpath(args.output) == os.path.realpath(args.plot)):   # links resolved
     raise UsageError('--output and --plot name the same file')
 
 
@@ -218,10 +239,10 @@ def _report(args, result, seconds: float, image0, image1, text=None) -> None:
              if verified else '')
   print(f'{n} matches{inliers} ({seconds:.2f} s including compilation)')
   extra = {'inliers': verified['inliers']} if verified else {}
-  if args.output:
+  if args.output is not None:
     _write_matches(args.output, result, **extra)
     print(f'matches written to {args.output}')
-  if args.plot:
+  if args.plot is not None:
     from xoftr_jax import visualize  # pylint: disable=import-outside-toplevel
     visualize.save_matches(args.plot, image0, image1, result['keypoints0'],
                            result['keypoints1'], result['confidence'], text=text, **extra)

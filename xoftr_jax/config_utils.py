@@ -217,6 +217,9 @@ def _ints(n: int, lo: int, hi: int) -> Callable[[Any], bool]:
                     and all(_int_in(lo, hi)(x) for x in v))
 
 
+# A softmax temperature divides float32 similarities (official: 0.1): below 1e-3 they
+# overflow to inf and every match is lost silently (1e-320 is 0 in float32).
+_TEMPERATURE = 'a number in [0.001, 100]'
 # key -> (check, what it must be). Keys absent from a config are skipped (older files).
 _RULES = {
     'model.resolution': (lambda v: isinstance(v, (tuple, list)) and tuple(v) == (8, 2),
@@ -243,8 +246,7 @@ _RULES = {
                                      f'{MAX_SIDE // 8}]'),
     'model.match_coarse.match_type': (_one_of('dual_softmax'), "'dual_softmax' (the only "
                                       'one implemented)'),
-    'model.match_coarse.dsmax_temperature': (_real_in(0, 100, open_low=True),
-                                             'a number in (0, 100]'),
+    'model.match_coarse.dsmax_temperature': (_real_in(1e-3, 100), _TEMPERATURE),
     'model.match_coarse.train_coarse_percent': (_real_in(0, 1, open_low=True),
                                                 'a number in (0, 1]'),
     'model.match_coarse.train_pad_num_gt_min': (_int_in(0, 1 << 20), 'an integer in '
@@ -252,7 +254,7 @@ _RULES = {
     'model.match_coarse.max_matches': (_int_in(1, MAX_MATCHES), f'an integer in [1, '
                                        f'{MAX_MATCHES}]'),
     'model.match_coarse.row_chunk': (_int_in(0, MAX_CHUNK), f'an integer in [0, {MAX_CHUNK}]'),
-    'model.fine.dsmax_temperature': (_real_in(0, 100, open_low=True), 'a number in (0, 100]'),
+    'model.fine.dsmax_temperature': (_real_in(1e-3, 100), _TEMPERATURE),
     'model.fine.thr': (_real_in(0, 1), 'a number in [0, 1]'),
     'model.fine.mlp_hidden_dim_coef': (_int_in(1, 16), 'an integer in [1, 16]'),
     'model.fine.nhead_fine_level': (_int_in(1, 64), 'an integer in [1, 64]'),

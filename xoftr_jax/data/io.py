@@ -14,8 +14,118 @@ import cv2
 import numpy as np
 
 
+# Image files are checked before OpenCV decodes them (`check_image_file`): a 1-MB PNG may
+# declare 30000 x 30000 pixels, and a truncated JPEG decodes to grey with a warning only.
+MAX_IMAGE_PIXELS = 1 << 26   # 67 M pixels (e.g. 8192 x 8192): 400 MB as 16-bit RGB
+IMAGE_FORMATS = 'PNG, JPEG, TIFF, BMP, WebP, PNM/PFM'
+_HEAD_BYTES = 1 << 16
+_TAIL_BYTES = 1 << 20
+
+
+def _jpeg_size(f, size: int):
+  """(w, h) from the first start-of-frame marker of a JPEG, or None."""
+  pos = 2
+  for _ in range(4096):                     # segments before the frame (APPn, DQT, ...)
+    f.seek(pos)
+    marker = f.read(2)
+    if len(marker) < 2 or marker[0] != 0xFF:
+      return None
+    kind = marker[1]
+    if kind == 0xFF:                        # fill byte
+      pos += 1
+      continue
+    if kind in (0x01, 0xD8) or 0xD0 <= kind <= 0xD7:
+      pos += 2
+      continue
+    length = int.from_bytes(f.read(2), 'big')
+    if 0xC0 <= kind <= 0xCF and kind not in (0xC4, 0xC8, 0xCC):
+      frame = f.read(5)
+      return (int.from_bytes(frame[3:5], 'big'), int.from_bytes(frame[1:3], 'big')) if len(
+          frame) == 5 else None
+    if kind == 0xD9 or length < 2 or pos + 2 + length > size:
+      return None
+    pos += 2 + length
+  return None
+
+
+def _tiff_size(f, head: bytes):
+  order = 'little' if head[:2] == b'II' else 'big'
+  f.seek(int.from_bytes(head[4:8], order))
+  count = int.from_bytes(f.read(2), order)
+  found = {}
+  for _ in range(min(count, 4096)):
+    entry = f.read(12)
+    if len(entry) < 12:
+      break
+    tag, kind = int.from_bytes(entry[:2], order), int.from_bytes(entry[2:4], order)
+    if tag in (256, 257) and kind in (3, 4):
+      found[tag] = int.from_bytes(entry[8:10] if kind == 3 else entry[8:12], order)
+  return (found[256], found[257]) if len(found) == 2 else None
+
+
+def _pnm_size(head: bytes):
+  tokens, text = [], head[2:1024].decode('latin-1')
+  for line in text.splitlines():
+    tokens += line.split('#', 1)[0].split()
+    if len(tokens) >= 2:
+      break
+  try:
+    return int(tokens[0]), int(tokens[1])
+  except (IndexError, ValueError):
+    return None
+
+
+def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
+  """The (width, height) an image file's header declares, read before any decoding;
+  ValueError naming the file if the header is not one of `IMAGE_FORMATS`, declares more
+  than `MAX_IMAGE_PIXELS` pixels, or a PNG / JPEG is cut short (no IEND chunk /
+  end-of-image marker in its last MiB)."""
+  name = os.fspath(path)
+  if not os.path.isfile(name):
+    raise FileNotFoundError(f'cannot read image {name!r} (missing or not a file)')
+  size = os.path.getsize(name)
+  with open(name, 'rb') as f:
+    head = f.read(_HEAD_BYTES)
+    f.seek(max(0, size - _TAIL_BYTES))
+    tail = f.read(_TAIL_BYTES)
+    wh, end = None, None
+    if head.startswith(b'\x89PNG\r\n\x1a\n') and head[12:16] == b'IHDR':
+      wh, end = (int.from_bytes(head[16:20], 'big'), int.from_bytes(head[20:24], 'big')), b'IEND'
+    elif head.startswith(b'\xff\xd8'):
+      wh, end = _jpeg_size(f, size), b'\xff\xd9'
+    elif head[:4] in (b'II*\x00', b'MM\x00*'):
+      wh = _tiff_size(f, head)
+    elif head[:2] == b'BM' and len(head) >= 26:
+      header = int.from_bytes(head[14:18], 'little')
+      wh = ((int.from_bytes(head[18:20], 'little'), int.from_bytes(head[20:22], 'little'))
+            if header == 12 else (abs(int.from_bytes(head[18:22], 'little', signed=True)),
+                                  abs(int.from_bytes(head[22:26], 'little', signed=True))))
+    elif head[:4] == b'RIFF' and head[8:12] == b'WEBP':
+      chunk, b = head[12:16], head
+      if chunk == b'VP8X':
+        wh = 1 + int.from_bytes(b[24:27], 'little'), 1 + int.from_bytes(b[27:30], 'little')
+      elif chunk == b'VP8L' and len(b) >= 25:
+        wh = 1 + (b[21] | (b[22] & 0x3F) << 8), 1 + (b[22] >> 6 | b[23] << 2 | (b[24] & 0x0F) << 10)
+      elif chunk == b'VP8 ' and len(b) >= 30:
+        wh = int.from_bytes(b[26:28], 'little') & 0x3FFF, int.from_bytes(b[28:30], 'little') & 0x3FFF
+    elif head[:1] == b'P' and head[1:2] in b'123456fF' and len(head) > 2:
+      wh = _pnm_size(head)
+    else:
+      raise ValueError(f'image {name!r}: not a format this reader takes ({IMAGE_FORMATS})')
+  if wh is None or min(wh) < 1:
+    raise ValueError(f'image {name!r}: broken header (no image size)')
+  if wh[0] * wh[1] > MAX_IMAGE_PIXELS:
+    raise ValueError(f'image {name!r} is {wh[0]} x {wh[1]} pixels, over the limit of '
+                     f'{MAX_IMAGE_PIXELS:,} (resize it first)')
+  if end is not None and end not in tail:
+    raise ValueError(f'image {name!r} is truncated (no end marker): the file was cut short')
+  return wh
+
+
 def read_image(path: str | os.PathLike, color: bool = False) -> np.ndarray:
-  """Reads `path` as uint8 gray `[H, W]` (IMREAD_GRAYSCALE) or RGB `[H, W, 3]`."""
+  """Reads `path` as uint8 gray `[H, W]` (IMREAD_GRAYSCALE) or RGB `[H, W, 3]`, after
+  `check_image_file`."""
+  check_image_file(path)
   flag = cv2.IMREAD_COLOR if color else cv2.IMREAD_GRAYSCALE
   image = cv2.imread(os.fspath(path), flag)
   if image is None:
@@ -116,6 +226,7 @@ def read_thermal(path: str | os.PathLike) -> np.ndarray:
   name = os.fspath(path)
   if not os.path.isfile(name):
     raise FileNotFoundError(f'cannot read image {name!r} (missing)')
+  check_image_file(name)
   image = cv2.imread(name, cv2.IMREAD_ANYDEPTH)
   if image is None:
     raise ValueError(f'image {name!r} could not be read (not an image format OpenCV knows)')
@@ -150,9 +261,11 @@ def normalize_thermal(array: np.ndarray, method: str = 'minmax', low: float | No
   dtype = np.dtype(dtype)
   if dtype != np.uint8 and dtype.kind != 'f':
     raise ValueError(f'dtype must be uint8 or a float dtype, got {dtype}')
-  values = arr.astype(np.float64)
-  finite = np.isfinite(values)
-  valid = values[finite]
+  if arr.dtype.kind == 'f':
+    finite = np.isfinite(arr)
+    valid = arr[finite] if not finite.all() else arr.reshape(-1)
+  else:
+    finite, valid = None, arr.reshape(-1)   # integers: all finite, no copy
   if method == 'minmax':
     if low is not None or high is not None:
       raise ValueError("method='minmax' takes its range from the frame: pass no low / high")
@@ -167,11 +280,17 @@ def normalize_thermal(array: np.ndarray, method: str = 'minmax', low: float | No
     if low is None or high is None or not np.isfinite([low, high]).all() or not low < high:
       raise ValueError(f"method='fixed' needs finite low < high, got {low}, {high}")
     lo, hi = float(low), float(high)
-  unit = np.clip((values - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.zeros_like(values)
-  unit[~finite] = 0.0
-  if dtype == np.uint8:
-    return np.round(unit * 255.0).astype(np.uint8)
-  return unit.astype(dtype)
+  del valid
+  # float64 maths in row blocks, written into the result: memory ~ the result, not 4x it.
+  out = np.zeros(arr.shape, dtype)
+  if hi > lo:
+    rows = max(1, (1 << 20) // max(1, int(np.prod(arr.shape[1:]))))
+    for r in range(0, arr.shape[0], rows):
+      unit = np.clip((arr[r:r + rows].astype(np.float64) - lo) / (hi - lo), 0.0, 1.0)
+      if finite is not None:
+        unit[~finite[r:r + rows]] = 0.0
+      out[r:r + rows] = np.round(unit * 255.0) if dtype == np.uint8 else unit
+  return out
 
 
 def read_gray_unit(path: str | os.PathLike, method: str = 'minmax', low: float | None = None,
@@ -179,6 +298,6 @@ def read_gray_unit(path: str | os.PathLike, method: str = 'minmax', low: float |
   """float32 gray `[H, W]` in [0, 1] from any file: 8-bit as `u8 / 255` (what reading
   with `IMREAD_GRAYSCALE` gives), 16-bit or float files through `normalize_thermal`."""
   image = read_thermal(path)
-  if image.dtype == np.uint8:
-    return image.astype(np.float32) / 255.0
+  if image.dtype == np.uint8:   # one float32 result, the values of astype(float32) / 255
+    return np.divide(image, np.float32(255), dtype=np.float32)
   return normalize_thermal(image, method, low, high, dtype=np.float32)
