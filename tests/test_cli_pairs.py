@@ -68,6 +68,8 @@ def test_pairs_write_one_npz_per_pair_with_inliers(tmp_path, images, fixtures_di
     (['--pairs', 'empty.txt', '--output-dir', 'o'], 'no pairs in the file'),
     (['--pairs', 'binary.txt', '--output-dir', 'o'], r'--pairs binary.txt, line 2: not UTF-8 text'),
     (['--pairs', 'huge.txt', '--output-dir', 'o'], r'huge.txt: 67,108,865 bytes; at most'),
+    (['--pairs', 'long.txt', '--output-dir', 'o'], r'long.txt, line 1: longer than 16,384 bytes'),
+    (['--pairs', 'pairs.txt', '--output-dir', 'img'], r'00000_im0_im1.npz would replace an input'),
     (['--pairs', 'pairs.txt', '--output-dir', 'pairs.txt'], 'is not a directory'),
     (['--pairs', 'pairs.txt', '--output-dir', 'o', '--ransac', 'affine'], 'invalid choice'),
     (['a.png', 'b.png', '--ransac-threshold', '-1'], 'must be a positive number'),
@@ -81,6 +83,8 @@ def test_pairs_usage_errors_are_one_line(tmp_path, images, monkeypatch, capsys, 
   (tmp_path / 'binary.txt').write_bytes(b'img/im0.png img/im1.png\n\xff\xfe\x00\n')
   with open(tmp_path / 'huge.txt', 'wb') as f:   # sparse: 64 MiB + 1 byte of zeros
     f.truncate((64 << 20) + 1)
+  (tmp_path / 'long.txt').write_text('ab ' * 20_000)   # one line of 20,000 fields
+  (tmp_path / 'img' / '00000_im0_im1.npz').symlink_to(tmp_path / 'img' / 'im0.png')
   for name in ('a.png', 'b.png'):
     cv2.imwrite(name, textured(48, 64, 0))
   assert cli.main(['match', *args]) == 2
@@ -88,6 +92,7 @@ def test_pairs_usage_errors_are_one_line(tmp_path, images, monkeypatch, capsys, 
   assert '\n' not in err and err.startswith('error: ')
   assert __import__('re').search(match, err), err
   assert not (tmp_path / 'o').exists()   # nothing made before the pairs were read
+  assert (tmp_path / 'img' / 'im0.png').stat().st_size > 100   # the input is intact
 
 
 def test_help_shows_the_stored_defaults_and_version(capsys):

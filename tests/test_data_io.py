@@ -227,3 +227,25 @@ def test_hostile_image_files_are_refused_before_decoding(tmp_path):
   (tmp_path / 'a.gif').write_bytes(b'GIF89a' + bytes(64))
   with pytest.raises(ValueError, match="a.gif': not a format this reader takes"):
     io.read_gray_unit(tmp_path / 'a.gif')
+
+
+def test_image_headers_that_lie_are_read_as_decoders_read_them(tmp_path):
+  """Second-round attacks: an FF D9 in a JPEG comment does not end the file (the marker walk
+  skips segments by length), a TIFF size tag given twice is refused (libtiff keeps the first),
+  a PNM comment ends at LF only, never at \\x85 (str.splitlines would)."""
+  image = np.random.default_rng(1).integers(0, 256, (64, 64), np.uint8)
+  data = cv2.imencode('.jpg', image)[1].tobytes()
+  comment = b'\xff\xfe\x00\x04\xff\xd9'
+  (tmp_path / 'com.jpg').write_bytes(data[:2] + comment + data[2:len(data) // 3])
+  with pytest.raises(ValueError, match="com.jpg' is truncated"):
+    io.check_image_file(tmp_path / 'com.jpg')
+  (tmp_path / 'whole.jpg').write_bytes(data[:2] + comment + data[2:])
+  assert io.check_image_file(tmp_path / 'whole.jpg') == (64, 64)
+  tag = lambda t, v: struct.pack('<HHII', t, 3, 1, v)
+  (tmp_path / 'dup.tif').write_bytes(b'II*\x00' + struct.pack('<IH', 8, 3) + tag(256, 16384)
+                                     + tag(257, 16384) + tag(256, 1) + bytes(4))
+  with pytest.raises(ValueError, match='dup.tif.: broken header'):
+    io.check_image_file(tmp_path / 'dup.tif')
+  (tmp_path / 'c.pgm').write_bytes(b'P5\n#\x85 1 1\n16384 16384\n255\n')
+  with pytest.raises(ValueError, match='is 16384 x 16384 pixels'):
+    io.check_image_file(tmp_path / 'c.pgm')

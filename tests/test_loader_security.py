@@ -369,20 +369,49 @@ def _counter_copies(calls: int, entries: int) -> bytes:
   return pickle.EMPTY_DICT + d + counter + op_str('junk') + copies + pickle.SETITEM
 
 
-@pytest.mark.parametrize('body, match', [
+def _stale_counter_copies(calls: int, entries: int) -> bytes:
+  """As `_counter_copies`, the argument tuple (d,) memoised while d is still empty and d
+  filled after (a scan that sizes values when made sees an empty argument)."""
+  d = (pickle.EMPTY_DICT + pickle.BINPUT + b'\x00' + pickle.TUPLE1 + pickle.BINPUT + b'\x01'
+       + pickle.POP + pickle.BINGET + b'\x00' + pickle.MARK + b''.join(
+           op_int(i) + pickle.NONE for i in range(entries)) + pickle.SETITEMS + pickle.POP)
+  counter = op_global('collections', 'Counter') + pickle.BINPUT + b'\x02' + pickle.POP
+  copies = pickle.EMPTY_LIST + (pickle.BINGET + b'\x02' + pickle.BINGET + b'\x01'
+                                + pickle.REDUCE + pickle.APPEND) * calls
+  return pickle.EMPTY_DICT + d + counter + op_str('junk') + copies + pickle.SETITEM
+
+
+def _dag_tuple(levels: int) -> bytes:
+  """T_k = (T_{k-1}, T_{k-1}): 2**levels objects in `levels` tuples (a hash walks them all)."""
+  body = pickle.EMPTY_TUPLE + pickle.BINPUT + b'\x00'
+  for k in range(levels):
+    body += pickle.BINGET + bytes([k]) + pickle.DUP + pickle.TUPLE2 + pickle.BINPUT + bytes([k + 1])
+    body += pickle.POP + (pickle.POP if k == 0 else b'')
+  return body + pickle.BINGET + bytes([levels])
+
+
+@pytest.mark.parametrize('body, max_bytes, match', [
     # A key nested 300,000 deep (300 KB): hashing it overflowed the C stack (SIGSEGV).
-    (op_dict([(pickle.EMPTY_TUPLE + pickle.TUPLE1 * 300_000, pickle.NONE)]), 'more than 32 deep'),
-    (pickle.EMPTY_LIST + pickle.TUPLE1 * 40, 'more than 32 deep'),     # values too (repr recursion)
-    (op_dict([(op_tuple(*(op_int(i) for i in range(100))), pickle.NONE)]), 'dict key of 101 objects'),
-    (pickle.LONG4 + struct.pack('<I', 1 << 19) + b'\x01' * (1 << 19), 'wider than 64 bits'),
-    (op_int(1 << 64), 'wider than 64 bits'),
-    # Counter(d) copies d: the calls are charged what they walk, not 5 opcodes each.
-    (_counter_copies(200, 2000), 'bytes of objects'),
+    (op_dict([(pickle.EMPTY_TUPLE + pickle.TUPLE1 * 300_000, pickle.NONE)]), None,
+     'dict key <tuple of 1 items> at byte .* is not a string or an int'),
+    # ... and a key of 2**30 objects in 30 tuples, given to OrderedDict (106 s of hashing).
+    (op_call(op_global('collections', 'OrderedDict'),
+             pickle.EMPTY_LIST + pickle.MARK + (op_tuple(_dag_tuple(29), pickle.NONE)) * 20
+             + pickle.APPENDS), None, 'with string or int keys'),
+    (op_dict([(op_tuple(*(op_int(i) for i in range(100))), pickle.NONE)]), None,
+     'dict key <tuple of 100 items>'),
+    # Values may nest deep: nothing walks them (the reader finds no state dict in a tuple).
+    (pickle.EMPTY_LIST + pickle.TUPLE1 * 300_000, None, 'no state dict found'),
+    (pickle.LONG4 + struct.pack('<I', 1 << 19) + b'\x01' * (1 << 19), None, 'wider than 64 bits'),
+    (op_int(1 << 64), None, 'wider than 64 bits'),
+    # Counter(d) would copy d: charged as made, and Counter now makes an empty dict.
+    (_counter_copies(200, 2000), 16 * MiB, 'bytes of objects'),
+    (_stale_counter_copies(3000, 20_000), 64 * MiB, 'bytes of objects'),   # sized when called
 ])
-def test_pickle_shapes_and_calls_are_bounded_before_it_runs(tmp_path, body, match):
+def test_pickle_values_and_calls_are_bounded(tmp_path, body, max_bytes, match):
   path = write_ckpt(tmp_path / 'shape.ckpt', pickled(body), raw=True)
   with pytest.raises(checkpoint.CheckpointError, match=match):
-    checkpoint.read_torch_state_dict(path, max_bytes=16 * MiB)
+    checkpoint.read_torch_state_dict(path, max_bytes=max_bytes)
 
 
 def test_huge_sides_of_empty_tensors_and_moot_strides(tmp_path):
@@ -492,6 +521,8 @@ def bombs(tmp_path_factory):
   # 2000 x Counter(d) of 20,000 entries: ~1.3 GB of copies if run.
   files['Counter copies'] = (write_ckpt(d / 'counter.ckpt', pickled(_counter_copies(2000, 20_000)),
                                         raw=True), 64 * MiB)
+  files['Counter copies, stale memo'] = (write_ckpt(d / 'stale.ckpt', pickled(
+      _stale_counter_copies(3000, 20_000)), raw=True), 64 * MiB)    # 26x max_bytes in round 2
   lying = _bomb_ckpt(d / 'lying.ckpt', 32 * MiB, 4)
   _patch_sizes(lying, 'archive/data/0', 16)     # headers say 16 bytes, the stream inflates to 128 MiB
   files['zip bomb, headers lie'] = (lying, None)
@@ -570,6 +601,7 @@ def test_hostile_files_are_refused_in_bounded_memory(bombs):
   assert 'inflates' in messages['npz zip bomb']
   assert 'is over the 1,073,741,824-byte limit' in messages['npz huge declared shape']
   assert 'bytes of objects' in messages['Counter copies']
+  assert 'bytes of objects' in messages['Counter copies, stale memo']
 
 
 def test_weights_are_read_in_about_their_size(tmp_path):
@@ -713,7 +745,7 @@ def test_npz_control(tmp_path):
     (_HEADER, None, {'params/a/k': _npy_header_bytes('<f4', (4,)) + bytes(4)}, 'declares 16'),
     (_HEADER, None, {'params/a/k': _npy_header_bytes('<f4', (1 << 36,)) + bytes(4)}, 'is over the'),
     (_HEADER, None, {'params/a/k': b'\x93NUMPY\x03\x00' + bytes(16)}, 'format version'),
-    (_HEADER, None, {'params/a/k': b'not an npy file at all'}, 'unreadable .npy header'),
+    (_HEADER, None, {'params/a/k': b'not an npy file at all'}, 'not a .npy array of format version'),
 ])
 def test_broken_npz_files_are_refused(tmp_path, header, arrays, raw, match):
   path = write_npz(tmp_path / 'bad.npz', header, arrays, raw)

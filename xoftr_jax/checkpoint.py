@@ -12,11 +12,11 @@ what that promises and what it does not):
   inflating more than `MAX_INFLATE_RATIO` times; every member is read in
   bounded chunks up to its declared size, which must equal what the pickle
   declares.
-* the pickle: its opcodes are scanned before it is unpickled (`_scan_pickle`):
-  only the opcodes of plain data, memo indices in order, 64-bit ints, containers
-  nested at most 32 deep, small dict keys, and an estimate of the memory its
-  objects and calls take within a quarter of `max_bytes`. The unpickler
-  resolves only `_rebuild_tensor_v2`, `OrderedDict`, `Counter` (a MultiStepLR's
+* the pickle: run by the reader's own pickle machine (`_Unpickler`, not
+  `pickle.Unpickler`): only the opcodes of plain data, memo indices in order,
+  64-bit ints, string or int dict keys, every value charged as made within a
+  quarter of `max_bytes`, nothing of the file hashed, compared or printed whole.
+  It resolves only `_rebuild_tensor_v2`, `OrderedDict`, `Counter` (a MultiStepLR's
   milestones) and the float/int/bool storage types, what a Lightning checkpoint
   needs; each to an opaque object (`_Sealed`) that takes no attributes and
   refuses BUILD, so a file cannot change any object of this process.
@@ -80,16 +80,16 @@ FORMAT_VERSION = 1
 # override DEFAULT_MAX_BYTES per call.
 DEFAULT_MAX_BYTES = 1 << 30       # file size, and tensor + storage bytes materialised
 MAX_ZIP_ENTRIES = 1 << 16         # the official checkpoint has 253
+MAX_NPZ_MEMBERS = 1 << 12         # the project's .npz of the full model: ~500
 _MAX_DIRECTORY_FIELD = 1024       # a member's name, extra field or comment (torch's: < 64, 0, 0)
 MAX_INFLATE_RATIO = 100           # members over _RATIO_FREE_BYTES; torch never compresses
 _RATIO_FREE_BYTES = 1 << 20
 _CHUNK = 1 << 20                  # bounded reads
 _MAX_NDIM = 16
-_MAX_NPY_HEADER = 10000           # numpy's own default
+_MAX_NPY_HEADER = 1024            # numpy writes ~118 bytes (padded to 64)
 _MAX_JSON_HEADER = 1 << 20
-_PICKLE_OBJECT_COST = 256         # bytes an opcode may make the unpickler allocate, at most
-_MAX_PICKLE_DEPTH = 32            # containers in containers (a Lightning checkpoint: < 8)
-_MAX_KEY_NODES = 64               # objects in one dict key (a hashed key is walked whole)
+_VALUE_COST = 64                  # bytes charged for each value the pickle makes
+_SLOT_COST = 16                   # ... for each item a container holds (a dict entry: 4x)
 _MAX_INDEX = (1 << 63) - 1        # sizes, strides, offsets: 64-bit, as torch's
 COLLECTIONS = ('params', 'batch_stats')
 
@@ -145,9 +145,23 @@ def _check_extent(shape: tuple, itemsize: int, limit: int, what: str) -> None:
 
 
 def _shown(value, width: int = 200) -> str:
-  """`value` for an error message: printable, at most `width` characters (names from a file
-  may hold terminal escapes or be megabytes long)."""
-  text = value if type(value) is str and value.isprintable() else repr(value)
+  """`value` for an error message, built in time and memory bounded by `width`: a string
+  cut, then escaped if not printable (names from a file may hold terminal escapes or be
+  megabytes long); a number or a tuple of a few numbers as it is; anything else by its type
+  and length (the repr of a pickled list of 40,000 references to one 1-MB string is 40 GB)."""
+  if type(value) is str:
+    text = value[:width]
+    text = text if text.isprintable() else repr(text)
+  elif value is None or type(value) in (bool, int, float) or (
+      type(value) in (tuple, list) and len(value) <= _MAX_NDIM
+      and all(type(v) in (bool, int, float) for v in value)):
+    text = repr(value)
+  elif isinstance(value, _Sealed):
+    text = repr(value)
+  elif type(value) in (tuple, list, dict, bytes, _StateDict):
+    text = f'<{type(value).__name__} of {len(value):,} items>'
+  else:
+    text = f'<{type(value).__name__}>'
   return text if len(text) <= width else text[:width] + '...'
 
 
@@ -383,12 +397,7 @@ class _Tensor(_Sealed):
 
 
 class _StateDict(OrderedDict):
-  """What the pickle's `collections.OrderedDict()` builds."""
-
-  def __setstate__(self, state):
-    if type(state) not in (dict, _StateDict) or set(state) - {'_metadata'}:
-      raise CheckpointError('the pickle sets attributes other than _metadata on an '
-                            'OrderedDict; refused')
+  """What the pickle's `collections.OrderedDict()` builds (the one BUILD target, `_Unpickler`)."""
 
 
 def _ordered_dict(*args):
@@ -396,17 +405,16 @@ def _ordered_dict(*args):
     return _StateDict()
   items = args[0]
   if (len(args) == 1 and type(items) is list
-      and all(type(i) is tuple and len(i) == 2 for i in items)):
+      and all(type(i) is tuple and len(i) == 2 and type(i[0]) in (str, int) for i in items)):
     return _StateDict(items)
-  raise CheckpointError('OrderedDict is called with arguments other than () or [(key, value)]')
+  raise CheckpointError('OrderedDict is called with arguments other than () or [(key, value)] '
+                        'with string or int keys')
 
 
 def _counter(*args):
-  """`collections.Counter` (a MultiStepLR's milestones): read as a plain dict."""
-  if not args:
+  """`collections.Counter` (a MultiStepLR's milestones): an empty dict, its argument unread."""
+  if not args or (len(args) == 1 and type(args[0]) in (dict, _StateDict)):
     return {}
-  if len(args) == 1 and type(args[0]) in (dict, _StateDict):
-    return dict(args[0])
   raise CheckpointError('Counter is called with arguments other than () or a dict')
 
 
@@ -414,13 +422,13 @@ def _rebuild_tensor(storage, offset, size, stride, requires_grad=False, backward
                     metadata=None, *extra):
   """`torch._utils._rebuild_tensor_v2`: validates the view, reads nothing."""
   if type(storage) is not _Storage:
-    raise CheckpointError(f'_rebuild_tensor_v2 is given {storage!r} instead of a storage of '
+    raise CheckpointError(f'_rebuild_tensor_v2 is given {_shown(storage)} instead of a storage of '
                           'the archive')
   if not _is_index(offset):
-    raise CheckpointError(f'tensor of {storage!r}: offset {offset!r} is not a non-negative int')
+    raise CheckpointError(f'tensor of {storage!r}: offset {_shown(offset)} is not a non-negative int')
   if (type(size) is not tuple or type(stride) is not tuple or len(size) != len(stride)
       or len(size) > _MAX_NDIM or not all(_is_index(n) for n in size + stride)):
-    raise CheckpointError(f'tensor of {storage!r}: size {size!r} / stride {stride!r} are not '
+    raise CheckpointError(f'tensor of {storage!r}: size {_shown(size)} / stride {_shown(stride)} are not '
                           f'tuples of at most {_MAX_NDIM} non-negative ints of equal length')
   if (type(requires_grad) is not bool or extra or type(backward_hooks) not in (dict, _StateDict)
       or backward_hooks or metadata not in (None, {})):
@@ -444,143 +452,6 @@ _GLOBALS = {
     **{('torch', name): _StorageType(name) for name in _STORAGE_DTYPES},
 }
 
-# Opcodes of plain data, containers, memo, globals, REDUCE/BUILD and binary persistent
-# ids (protocols 2 to 4, what torch.save writes). Not: INST/OBJ/NEWOBJ(_EX),
-# EXT*, text persistent ids, protocol-5 buffers, protocol-0 text opcodes.
-_SAFE_OPCODES = frozenset({
-    'PROTO', 'FRAME', 'STOP', 'MARK', 'POP', 'POP_MARK', 'DUP',
-    'NONE', 'NEWTRUE', 'NEWFALSE', 'BININT', 'BININT1', 'BININT2', 'LONG1', 'LONG4', 'BINFLOAT',
-    'BINUNICODE', 'SHORT_BINUNICODE', 'BINUNICODE8', 'BINBYTES', 'SHORT_BINBYTES', 'BINBYTES8',
-    'EMPTY_TUPLE', 'TUPLE', 'TUPLE1', 'TUPLE2', 'TUPLE3', 'EMPTY_LIST', 'APPEND', 'APPENDS',
-    'LIST', 'EMPTY_DICT', 'DICT', 'SETITEM', 'SETITEMS',
-    'BINPUT', 'LONG_BINPUT', 'MEMOIZE', 'BINGET', 'LONG_BINGET',
-    'GLOBAL', 'STACK_GLOBAL', 'REDUCE', 'BUILD', 'BINPERSID',
-})
-
-
-# The stack effect of the container opcodes `_scan_pickle` follows (others push one value).
-_POP_TO_MARK = frozenset({'TUPLE', 'LIST', 'DICT', 'APPENDS', 'SETITEMS', 'POP_MARK'})
-_POP_N = {'TUPLE1': 1, 'TUPLE2': 2, 'TUPLE3': 3, 'APPEND': 1, 'SETITEM': 2, 'STACK_GLOBAL': 2,
-          'REDUCE': 2, 'BUILD': 1, 'BINPERSID': 1, 'STOP': 1}
-_NO_PUSH = frozenset({'PROTO', 'FRAME', 'MARK', 'POP', 'POP_MARK', 'STOP', 'BINPUT',
-                      'LONG_BINPUT', 'MEMOIZE', 'APPEND', 'APPENDS', 'SETITEM', 'SETITEMS',
-                      'BUILD'})
-
-
-class _Shape:
-  """What `_scan_pickle` knows of a value: how deep its containers nest and how many
-  objects it holds (what hashing it as a dict key walks)."""
-  __slots__ = ('depth', 'nodes')
-
-  def __init__(self, depth: int = 0, nodes: int = 1):
-    self.depth, self.nodes = depth, nodes
-
-
-def _scan_pickle(data: bytes, budget: int) -> None:
-  """Walks the opcodes without running them: refuses unknown opcodes, a truncated
-  stream, memo indices out of order (a `LONG_BINPUT 4e9` makes the unpickler
-  allocate and clear a 32 GB memo), more objects than `budget` bytes hold, ints
-  wider than 64 bits (multiplying two 60-MB ints takes minutes), and, following
-  the stack, containers nested deeper than `_MAX_PICKLE_DEPTH` (hashing a tuple
-  nested 300,000 deep overflows the C stack) or dict keys of more than
-  `_MAX_KEY_NODES` objects (each SETITEM walks its key whole)."""
-  puts = cost = 0
-  stack: list[_Shape] = []
-  marks: list[int] = []
-  memo: dict[int, _Shape] = {}
-
-  def grow(into: _Shape, items, pos: int) -> _Shape:
-    for item in items:
-      into.depth = max(into.depth, item.depth + 1)
-      into.nodes += item.nodes
-    if into.depth > _MAX_PICKLE_DEPTH:
-      raise CheckpointError(f'the pickle nests containers more than {_MAX_PICKLE_DEPTH} deep '
-                            f'(at byte {pos})')
-    return into
-
-  def check_keys(items, pos: int) -> None:
-    for key in items[::2]:
-      if key.nodes > _MAX_KEY_NODES:
-        raise CheckpointError(f'the pickle uses a dict key of {key.nodes:,} objects (at byte '
-                              f'{pos}); at most {_MAX_KEY_NODES} are read')
-
-  try:
-    for op, arg, pos in pickletools.genops(data):
-      name = op.name
-      if name not in _SAFE_OPCODES:
-        raise CheckpointError(f'pickle opcode {name} at byte {pos} is not used by tensor '
-                              'checkpoints; refused')
-      cost += _PICKLE_OBJECT_COST + (4 * len(arg) if isinstance(arg, (str, bytes)) else 0)
-      if cost > budget:
-        raise CheckpointError(f'the pickle would build more than {budget:,} bytes of objects '
-                              '(a quarter of max_bytes)')
-      if name in ('LONG1', 'LONG4') and not -_MAX_INDEX - 1 <= arg <= _MAX_INDEX:
-        raise CheckpointError(f'pickle int at byte {pos} is wider than 64 bits; refused')
-      if name == 'PROTO' and arg > 4:
-        raise CheckpointError(f'pickle protocol {arg} (torch writes 2)')
-      # The memo, in order.
-      if name in ('BINPUT', 'LONG_BINPUT', 'MEMOIZE'):
-        index = puts if name == 'MEMOIZE' else arg
-        if index > puts:
-          raise CheckpointError(f'pickle memo index {index:,} at byte {pos} is out of order')
-        puts += index == puts
-        memo[index] = stack[-1]
-        continue
-      if name in ('BINGET', 'LONG_BINGET'):
-        if arg >= puts:
-          raise CheckpointError(f'pickle memo index {arg:,} at byte {pos} was never stored')
-        stack.append(memo[arg])
-        continue
-      # The stack: what each opcode takes, then what it leaves.
-      if name == 'MARK':
-        marks.append(len(stack))
-        continue
-      if name == 'POP':
-        if marks and marks[-1] == len(stack):
-          marks.pop()
-        else:
-          stack.pop()
-        continue
-      if name == 'DUP':
-        stack.append(stack[-1])
-        continue
-      if name in _POP_TO_MARK:
-        start = marks.pop()
-        items, stack[start:] = stack[start:], []
-      else:
-        n = _POP_N.get(name, 0)
-        if n > len(stack):
-          raise IndexError('stack underflow')
-        items = stack[len(stack) - n:] if n else []
-        del stack[len(stack) - n:]
-      if name in ('APPEND', 'APPENDS', 'SETITEM', 'SETITEMS', 'BUILD'):
-        if name in ('SETITEM', 'SETITEMS'):
-          check_keys(items, pos)
-        grow(stack[-1], items, pos)   # the container stays on the stack, now holding them
-      elif name == 'DICT':
-        check_keys(items, pos)
-        stack.append(grow(_Shape(), items, pos))
-      elif name in ('TUPLE', 'TUPLE1', 'TUPLE2', 'TUPLE3', 'LIST'):
-        stack.append(grow(_Shape(), items, pos))
-      elif name == 'REDUCE':          # a call's result may hold its arguments
-        stack.append(grow(_Shape(), items[1:], pos))
-      elif name in ('EMPTY_TUPLE', 'EMPTY_LIST', 'EMPTY_DICT'):
-        stack.append(_Shape(1))
-      elif name not in _NO_PUSH:
-        stack.append(_Shape())
-      if name in ('REDUCE', 'BUILD'):
-        # A call may copy its arguments (Counter(d), OrderedDict(items)) and BUILD checks
-        # its state: each one costs what it walks, however often one memo entry is reused.
-        cost += items[-1].nodes * _PICKLE_OBJECT_COST
-        if cost > budget:
-          raise CheckpointError(f'the pickle would build more than {budget:,} bytes of objects '
-                                '(a quarter of max_bytes)')
-  except CheckpointError:
-    raise
-  except Exception as e:  # truncated or malformed stream
-    raise CheckpointError(f'corrupt pickle ({type(e).__name__}: {e})') from e
-
-
 class _Archive:
   """The storages of a torch zip archive, declared by the pickle's persistent ids."""
 
@@ -589,14 +460,14 @@ class _Archive:
 
   def storage(self, pid) -> _Storage:
     if not (type(pid) is tuple and len(pid) == 5 and pid[0] == 'storage'):
-      raise CheckpointError(f'unsupported persistent id {pid!r:.200}')
+      raise CheckpointError(f'unsupported persistent id {_shown(pid)}')
     _, storage_type, key, location, numel = pid
     if type(storage_type) is not _StorageType:
-      raise CheckpointError(f'unsupported storage type {storage_type!r:.100}')
+      raise CheckpointError(f'unsupported storage type {_shown(storage_type)}')
     if type(key) is not str or not re.fullmatch(r'\w{1,64}', key, re.ASCII):
-      raise CheckpointError(f'storage key {key!r:.100} is not a plain name')
+      raise CheckpointError(f'storage key {_shown(key)} is not a plain name')
     if type(location) is not str or not _is_index(numel):
-      raise CheckpointError(f'storage {key}: location {location!r:.100} / size {numel!r:.100} '
+      raise CheckpointError(f'storage {key}: location {_shown(location)} / size {_shown(numel)} '
                             'are not a string and a non-negative int')
     if key in self.storages:
       known = self.storages[key]
@@ -617,25 +488,163 @@ class _Archive:
     return self.storages[key]
 
 
-class _RestrictedUnpickler(pickle.Unpickler):
-  """Resolves `_GLOBALS` only; persistent ids are storages of `archive`."""
+# Opcodes of plain data, containers, memo, globals, REDUCE/BUILD and binary persistent
+# ids (protocols 2 to 4, what torch.save writes). Not: INST/OBJ/NEWOBJ(_EX),
+# EXT*, text persistent ids, protocol-5 buffers, protocol-0 text opcodes, sets.
+_SCALARS = frozenset({
+    'NONE', 'NEWTRUE', 'NEWFALSE', 'BININT', 'BININT1', 'BININT2', 'LONG1', 'LONG4', 'BINFLOAT',
+    'BINUNICODE', 'SHORT_BINUNICODE', 'BINUNICODE8', 'BINBYTES', 'SHORT_BINBYTES', 'BINBYTES8'})
+_NEW_CONTAINER = {'EMPTY_TUPLE': tuple, 'EMPTY_LIST': list, 'EMPTY_DICT': dict}
+_TUPLE_N = {'TUPLE1': 1, 'TUPLE2': 2, 'TUPLE3': 3}
 
-  def __init__(self, data: bytes, archive: _Archive):
-    super().__init__(io.BytesIO(data))
-    self._archive = archive
 
-  def find_class(self, module, name):
+class _Unpickler:
+  """The pickle machine of the reader (`pickle.Unpickler` is not used): the opcodes above,
+  the allowed globals (`_GLOBALS`) and binary persistent ids (storages of `archive`).
+
+  Every value it makes is charged to `budget` bytes when made, so memo references, DUP and
+  calls cost what they make however often they are reused (`Counter(d)` makes an empty
+  dict: its contents, a scheduler's milestones, are not read). Dict keys are strings or
+  64-bit ints, so no tuple or other container is ever hashed; BUILD is accepted only to set
+  the `_metadata` of an OrderedDict, and dropped; nothing of the file is ever walked whole,
+  compared or printed (errors use `_shown`). Time and memory are linear in the stream.
+  """
+
+  def __init__(self, data: bytes, archive: _Archive, budget: int):
+    self.data, self.archive, self.budget, self.used = data, archive, budget, 0
+
+  def _charge(self, nbytes: int) -> None:
+    self.used += nbytes
+    if self.used > self.budget:
+      raise CheckpointError(f'the pickle would build more than {self.budget:,} bytes of '
+                            'objects (a quarter of max_bytes)')
+
+  def _set_items(self, target, items: list, pos: int) -> None:
+    if type(target) not in (dict, _StateDict):
+      raise CheckpointError(f'SETITEM(S) at byte {pos} on {_shown(target)}, not a dict')
+    if len(items) % 2:
+      raise CheckpointError(f'SETITEMS at byte {pos} with an odd number of items')
+    self._charge(4 * _SLOT_COST * len(items))
+    for key, value in zip(items[::2], items[1::2]):
+      if type(key) not in (str, int):
+        raise CheckpointError(f'dict key {_shown(key)} at byte {pos} is not a string or an int')
+      target[key] = value
+
+  def load(self):
+    stack, marks, memo = [], [], []
+
+    def since_mark() -> list:
+      start = marks.pop()
+      items = stack[start:]
+      del stack[start:]
+      return items
+
+    def push(value, cost: int = _VALUE_COST) -> None:
+      self._charge(cost)
+      stack.append(value)
+
     try:
-      return _GLOBALS[(module, name)]
-    except (KeyError, TypeError):
-      raise CheckpointError(
-          f'refusing to unpickle the global {_shown(f"{module}.{name}")}. Only tensor state '
-          'dicts are read (no code from checkpoint files is executed); save the weights '
-          'with torch.save({"state_dict": model.state_dict()}) or convert them with '
-          'tools/convert_weights.py') from None
-
-  def persistent_load(self, pid):
-    return self._archive.storage(pid)
+      for op, arg, pos in pickletools.genops(self.data):
+        name = op.name
+        if name in _SCALARS:
+          if name in ('LONG1', 'LONG4') and not -_MAX_INDEX - 1 <= arg <= _MAX_INDEX:
+            raise CheckpointError(f'pickle int at byte {pos} is wider than 64 bits; refused')
+          value = {'NONE': None, 'NEWTRUE': True, 'NEWFALSE': False}.get(name, arg)
+          push(value, _VALUE_COST + (4 * len(arg) if type(arg) in (str, bytes) else 0))
+        elif name in _NEW_CONTAINER:
+          push(_NEW_CONTAINER[name]())
+        elif name == 'PROTO':
+          if arg > 4:
+            raise CheckpointError(f'pickle protocol {arg} (torch writes 2)')
+        elif name == 'FRAME':
+          pass
+        elif name == 'STOP':
+          return stack.pop()
+        elif name == 'MARK':
+          marks.append(len(stack))
+        elif name == 'POP':
+          if marks and marks[-1] == len(stack):
+            marks.pop()
+          else:
+            stack.pop()
+        elif name == 'POP_MARK':
+          since_mark()
+        elif name == 'DUP':
+          push(stack[-1], _SLOT_COST)
+        elif name in ('BINPUT', 'LONG_BINPUT', 'MEMOIZE'):
+          index = len(memo) if name == 'MEMOIZE' else arg
+          if index > len(memo):
+            raise CheckpointError(f'pickle memo index {index:,} at byte {pos} is out of order')
+          if index == len(memo):
+            self._charge(_SLOT_COST)
+            memo.append(stack[-1])
+          else:
+            memo[index] = stack[-1]
+        elif name in ('BINGET', 'LONG_BINGET'):
+          if arg >= len(memo):
+            raise CheckpointError(f'pickle memo index {arg:,} at byte {pos} was never stored')
+          push(memo[arg], _SLOT_COST)
+        elif name in ('TUPLE', 'LIST'):
+          items = since_mark()
+          push((tuple if name == 'TUPLE' else list)(items), _VALUE_COST + _SLOT_COST * len(items))
+        elif name in _TUPLE_N:
+          n = _TUPLE_N[name]
+          if len(stack) < n:
+            raise IndexError('stack underflow')
+          items = stack[len(stack) - n:]
+          del stack[len(stack) - n:]
+          push(tuple(items), _VALUE_COST + _SLOT_COST * n)
+        elif name in ('APPEND', 'APPENDS'):
+          items = since_mark() if name == 'APPENDS' else [stack.pop()]
+          if type(stack[-1]) is not list:
+            raise CheckpointError(f'{name} at byte {pos} on {_shown(stack[-1])}, not a list')
+          self._charge(_SLOT_COST * len(items))
+          stack[-1].extend(items)
+        elif name == 'DICT':
+          items = since_mark()
+          push({})
+          self._set_items(stack[-1], items, pos)
+        elif name in ('SETITEM', 'SETITEMS'):
+          items = since_mark() if name == 'SETITEMS' else [stack.pop(-2), stack.pop()]
+          self._set_items(stack[-1], items, pos)
+        elif name in ('GLOBAL', 'STACK_GLOBAL'):
+          if name == 'GLOBAL':
+            module, _, attr = arg.partition(' ')
+          else:
+            attr, module = stack.pop(), stack.pop()
+          found = _GLOBALS.get((module, attr)) if type(module) is type(attr) is str else None
+          if found is None:
+            raise CheckpointError(
+                f'refusing to unpickle the global {_shown(module)}.{_shown(attr)}. Only '
+                'tensor state dicts are read (no code from checkpoint files is executed); save '
+                'the weights with torch.save({"state_dict": model.state_dict()}) or convert '
+                'them with tools/convert_weights.py')
+          push(found)
+        elif name == 'REDUCE':
+          args, fn = stack.pop(), stack.pop()
+          if type(fn) is not _Global or type(args) is not tuple:
+            raise CheckpointError(f'REDUCE at byte {pos} calls {_shown(fn)} with '
+                                  f'{_shown(args)}; only the allowed globals are called')
+          # A call may copy its arguments (OrderedDict([(k, v), ...]) does): charged so.
+          push(fn(*args), _VALUE_COST + sum(4 * _SLOT_COST * len(a) for a in args
+                                            if type(a) in (tuple, list, dict, _StateDict)))
+        elif name == 'BUILD':
+          state = stack.pop()
+          if not (type(stack[-1]) is _StateDict and type(state) in (dict, _StateDict)
+                  and len(state) <= 1 and set(state) <= {'_metadata'}):
+            raise CheckpointError(f'BUILD at byte {pos} sets the state of {_shown(stack[-1])} '
+                                  f'to {_shown(state)}; only an OrderedDict\'s _metadata is '
+                                  'accepted (and dropped)')
+        elif name == 'BINPERSID':
+          push(self.archive.storage(stack.pop()))
+        else:
+          raise CheckpointError(f'pickle opcode {name} at byte {pos} is not used by tensor '
+                                'checkpoints; refused')
+      raise CheckpointError('corrupt pickle (no STOP opcode)')
+    except CheckpointError:
+      raise
+    except Exception as e:  # a truncated or malformed stream, a stack underflow
+      raise CheckpointError(f'corrupt pickle ({type(e).__name__}: {_shown(str(e))})') from e
 
 
 def _state_dict_of(obj) -> dict:
@@ -664,24 +673,20 @@ def _read_torch(zf: zipfile.ZipFile, limit: int) -> dict[str, np.ndarray]:
     raise CheckpointError(f'data.pkl is {info.file_size:,} bytes; at most {limit // 16:,} '
                           '(max_bytes / 16) are read')
   data = _read_member(zf, info, info.file_size).tobytes()
-  _scan_pickle(data, limit // 4)
-  try:
-    obj = _RestrictedUnpickler(data, _Archive(zf, prefix, limit)).load()
-  except CheckpointError:
-    raise
-  except Exception as e:  # a malformed stream the scan let through, wrong argument types
-    raise CheckpointError(f'unreadable checkpoint ({type(e).__name__}: {e})') from e
+  obj = _Unpickler(data, _Archive(zf, prefix, limit), limit // 4).load()
   del data
   entries = _state_dict_of(obj)
   for key, value in entries.items():
     if type(key) is not str:
-      raise CheckpointError(f'state dict key {key!r:.100} is not a string')
+      raise CheckpointError(f'state dict key {_shown(key)} is not a string')
     if type(value) is not _Tensor:
-      raise CheckpointError(f'state dict entry {key!r:.100} is not a tensor '
-                            f'({type(value).__name__})')
+      raise CheckpointError(f'state dict entry {_shown(key)} is not a tensor ({_shown(value)})')
   tensors = _unprefixed(entries)
   del obj, entries
-  storages = {t.storage.key: t.storage for t in tensors.values()}
+  views: dict[str, list] = {}   # storage key -> the names of the tensors it holds
+  for name, t in tensors.items():
+    views.setdefault(t.storage.key, []).append(name)
+  storages = {key: tensors[names[0]].storage for key, names in views.items()}
   total = sum(t.nbytes for t in tensors.values()) + sum(s.nbytes for s in storages.values())
   if total > limit:
     raise CheckpointError(f'the state dict takes {total:,} bytes (tensors and their '
@@ -689,9 +694,8 @@ def _read_torch(zf: zipfile.ZipFile, limit: int) -> dict[str, np.ndarray]:
   out = {}
   for key, storage in storages.items():
     raw = _read_member(zf, storage.info, storage.nbytes)
-    for name, t in tensors.items():
-      if t.storage is storage:
-        out[name] = t.materialize(raw)
+    for name in views[key]:
+      out[name] = tensors[name].materialize(raw)
     del raw
   return {name: out[name] for name in tensors}
 
@@ -984,31 +988,55 @@ def write_npz(path, arrays) -> None:
     raise
 
 
+# The header numpy writes (`np.lib.format`), matched exactly: numpy's own reader evaluates a
+# 10,000-character Python literal per member, re-tokenised when it fails, which a file of
+# 4,096 members with duplicate keys made take 70 s.
+_NPY_HEADER = re.compile(r"\{'descr': '([<>|=]?[a-zA-Z]\d{0,8})', 'fortran_order': (True|False), "
+                         r"'shape': \(((?:\d{1,19}, ?)*\d{0,19})\), \} *\n")
+
+
 def _npy_header(f, name: str):
-  """(shape, fortran_order, dtype) of an open `.npy` member, its header bounded."""
-  version = np.lib.format.read_magic(f)
-  if version == (1, 0):
-    header = np.lib.format.read_array_header_1_0(f, max_header_size=_MAX_NPY_HEADER)
-  elif version == (2, 0):
-    header = np.lib.format.read_array_header_2_0(f, max_header_size=_MAX_NPY_HEADER)
-  else:
-    raise CheckpointError(f'member {name!r}: .npy format version {version} is not read')
-  shape, fortran, dtype = header
-  if (type(shape) is not tuple or len(shape) > _MAX_NDIM
-      or not all(_is_index(n) for n in shape)):
-    raise CheckpointError(f'member {name!r}: shape {shape!r:.100} is not a tuple of at most '
-                          f'{_MAX_NDIM} non-negative ints')
-  return shape, bool(fortran), dtype
+  """(shape, fortran_order, dtype) of an open `.npy` member: magic, version 1 or 2, and a
+  header of at most `_MAX_NPY_HEADER` bytes in the exact form numpy writes."""
+  magic = f.read(8)
+  if magic[:6] != b'\x93NUMPY' or magic[6:] not in (b'\x01\x00', b'\x02\x00'):
+    raise CheckpointError(f'member {name!r}: not a .npy array of format version 1 or 2')
+  size = int.from_bytes(f.read(2 if magic[6] == 1 else 4), 'little')
+  if size > _MAX_NPY_HEADER:
+    raise CheckpointError(f'member {name!r}: a {size:,}-byte .npy header; at most '
+                          f'{_MAX_NPY_HEADER:,} are read')
+  match = _NPY_HEADER.fullmatch(f.read(size).decode('latin-1'))
+  if match is None:
+    raise CheckpointError(f'member {name!r}: the .npy header is not in the form numpy writes')
+  descr, fortran, sides = match.groups()
+  shape = tuple(int(n) for n in sides.replace(' ', '').split(',') if n)
+  if len(shape) > _MAX_NDIM or not all(_is_index(n) for n in shape):
+    raise CheckpointError(f'member {name!r}: shape {_shown(shape)} is not a tuple of at most '
+                          f'{_MAX_NDIM} non-negative 63-bit ints')
+  try:
+    dtype = np.dtype(descr)
+  except TypeError as e:
+    raise CheckpointError(f'member {name!r}: unknown dtype {descr!r}') from e
+  return shape, fortran == 'True', dtype
 
 
 def _npz_members(zf: zipfile.ZipFile, limit: int) -> dict:
   """{key: (info, shape, fortran, dtype)} from every member's header, each declared
   size checked against the member and `limit` before any array is read."""
+  infos = zf.infolist()
+  if len(infos) > MAX_NPZ_MEMBERS:
+    raise CheckpointError(f'{len(infos):,} members; a weights file has at most '
+                          f'{MAX_NPZ_MEMBERS:,} (the full model: ~500)')
+  for info in infos:   # names first: a header is parsed only in a plausible weights file
+    if not info.filename.endswith('.npy'):
+      raise CheckpointError(f'member {info.filename!r:.200} is not a .npy array')
+  keys = [info.filename[:-len('.npy')] for info in infos]
+  if FORMAT_KEY not in keys:
+    raise CheckpointError(f'npz without the {FORMAT_KEY} header; not an xoftr-jax weights file')
+  _check_variable_keys([k for k in keys if k != FORMAT_KEY], 'weights')
   members, total = {}, 0
-  for info in zf.infolist():
+  for info in infos:
     name = info.filename
-    if not name.endswith('.npy'):
-      raise CheckpointError(f'member {name!r:.200} is not a .npy array')
     _check_member(info)
     try:
       with zf.open(info) as f:
@@ -1100,8 +1128,7 @@ def load(path, max_bytes: int | None = None) -> tuple[dict, dict | None]:
     try:
       members = _npz_members(zf, limit)
       config = _read_header(zf, members)
-      keys = [k for k in members if k != FORMAT_KEY]
-      _check_variable_keys(keys, 'weights')
+      keys = [k for k in members if k != FORMAT_KEY]   # their names checked in _npz_members
       arrays = {}
       for key in keys:
         arrays[key] = _npz_array(zf, *members[key])

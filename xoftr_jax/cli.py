@@ -110,6 +110,7 @@ def _check_input(flag: str, path) -> None:
 
 MAX_PAIRS = 1_000_000            # pairs in one --pairs file
 MAX_PAIRS_FILE_BYTES = 64 << 20   # its size (split larger lists)
+MAX_PAIRS_LINE_BYTES = 1 << 14    # one line: two paths
 
 
 def read_pairs(path: str) -> list[tuple[str, str]]:
@@ -124,10 +125,12 @@ def read_pairs(path: str) -> list[tuple[str, str]]:
                      f'{MAX_PAIRS_FILE_BYTES:,} are read (split the file)')
   pairs, read = [], 0
   with open(file, 'rb') as f:
-    for n, raw in enumerate(f, 1):
+    for n, raw in enumerate(iter(lambda: f.readline(MAX_PAIRS_LINE_BYTES + 1), b''), 1):
       read += len(raw)
       if read > MAX_PAIRS_FILE_BYTES:   # the file grew while read
         raise UsageError(f'--pairs {path}: over {MAX_PAIRS_FILE_BYTES:,} bytes')
+      if len(raw) > MAX_PAIRS_LINE_BYTES:   # before .split() makes a string of each field
+        raise UsageError(f'--pairs {path}, line {n}: longer than {MAX_PAIRS_LINE_BYTES:,} bytes')
       try:
         line = raw.decode('utf-8')
       except UnicodeDecodeError:
@@ -152,6 +155,15 @@ def read_pairs(path: str) -> list[tuple[str, str]]:
   return pairs
 
 
+def _file_id(path):
+  """(device, inode) of an existing file (links resolved), else None."""
+  try:
+    st = os.stat(path)
+  except (OSError, ValueError):
+    return None
+  return st.st_dev, st.st_ino
+
+
 def _check_pairs_mode(args) -> None:
   """`match` takes two images or `--pairs` with `--output-dir`, not both."""
   if args.pairs is None:
@@ -172,6 +184,13 @@ def _check_pairs_mode(args) -> None:
   if not out.parent.is_dir():
     raise UsageError(f'--output-dir {out}: the directory {out.parent} does not exist')
   args.pair_list = read_pairs(args.pairs)   # before the directory is made: nothing left on error
+  if out.is_dir():   # no output file may replace an input (a weights file named like one)
+    inputs = {p for pair in args.pair_list for p in pair} | {args.pairs, args.weights, args.config}
+    ids = {_file_id(p) for p in inputs if p} - {None}
+    for i, pair in enumerate(args.pair_list):
+      target = out / pair_output_name(i, len(args.pair_list), pair)
+      if _file_id(target) in ids:
+        raise UsageError(f'--output-dir {out}: {target.name} would replace an input file')
   out.mkdir(exist_ok=True)
   if not os.access(out, os.W_OK | os.X_OK):
     raise UsageError(f'--output-dir {out}: not writable')
@@ -249,20 +268,24 @@ def _report(args, result, seconds: float, image0, image1, text=None) -> None:
     print(f'match picture written to {args.plot}')
 
 
+def pair_output_name(i: int, count: int, pair) -> str:
+  """`NNNNN_STEM0_STEM1.npz`: pair `i` of `count` in a pairs file."""
+  width = max(5, len(str(count - 1)))
+  return f'{i:0{width}d}_' + '_'.join(pathlib.Path(p).stem for p in pair) + '.npz'
+
+
 def _match_pairs(args, matcher) -> None:
   """`--pairs`: batches through `Matcher.match_iter`, one .npz per pair in `--output-dir`
   (`NNNNN_STEM0_STEM1.npz`, NNNNN the pair's place in the file), a progress bar."""
   from tqdm import tqdm  # pylint: disable=import-outside-toplevel
   pairs, out = args.pair_list, pathlib.Path(args.output_dir)
-  width = max(5, len(str(len(pairs) - 1)))
   matches = inliers = 0
   t0 = time.perf_counter()
   with tqdm(total=len(pairs), unit='pair', file=sys.stderr, dynamic_ncols=True) as bar:
     for i, result in matcher.match_iter(pairs, args.batch_size):
       verified = _verify(args, result)
       extra = {'inliers': verified['inliers']} if verified else {}
-      stems = '_'.join(pathlib.Path(p).stem for p in pairs[i])
-      _write_matches(out / f'{i:0{width}d}_{stems}.npz', result, image0=pairs[i][0],
+      _write_matches(out / pair_output_name(i, len(pairs), pairs[i]), result, image0=pairs[i][0],
                      image1=pairs[i][1], **extra)
       matches += len(result['confidence'])
       inliers += verified['num_inliers'] if verified else 0

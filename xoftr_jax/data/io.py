@@ -9,6 +9,7 @@ bottom-right to a square, divide by 255 in float32.
 from __future__ import annotations
 
 import os
+import re
 
 import cv2
 import numpy as np
@@ -19,36 +20,68 @@ import numpy as np
 MAX_IMAGE_PIXELS = 1 << 26   # 67 M pixels (e.g. 8192 x 8192): 400 MB as 16-bit RGB
 IMAGE_FORMATS = 'PNG, JPEG, TIFF, BMP, WebP, PNM/PFM'
 _HEAD_BYTES = 1 << 16
-_TAIL_BYTES = 1 << 20
 
 
-def _jpeg_size(f, size: int):
-  """(w, h) from the first start-of-frame marker of a JPEG, or None."""
-  pos = 2
-  for _ in range(4096):                     # segments before the frame (APPn, DQT, ...)
-    f.seek(pos)
-    marker = f.read(2)
-    if len(marker) < 2 or marker[0] != 0xFF:
-      return None
-    kind = marker[1]
-    if kind == 0xFF:                        # fill byte
+_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # start-of-frame markers
+
+
+def _jpeg_scan(data: bytes):
+  """((w, h) of the frame or None, whether the end-of-image marker is reached), walking the
+  marker segments by their lengths and the entropy-coded data after each scan to its next
+  marker, as a decoder does: an FF D9 inside a comment or thumbnail does not count."""
+  pos, wh = 2, None
+  for _ in range(1 << 16):
+    while data[pos:pos + 2] == b'\xff\xff':                 # fill bytes
       pos += 1
-      continue
+    if data[pos:pos + 1] != b'\xff' or pos + 1 >= len(data):
+      return wh, False
+    kind = data[pos + 1]
+    if kind == 0xD9:
+      return wh, True
     if kind in (0x01, 0xD8) or 0xD0 <= kind <= 0xD7:
       pos += 2
       continue
-    length = int.from_bytes(f.read(2), 'big')
-    if 0xC0 <= kind <= 0xCF and kind not in (0xC4, 0xC8, 0xCC):
-      frame = f.read(5)
-      return (int.from_bytes(frame[3:5], 'big'), int.from_bytes(frame[1:3], 'big')) if len(
-          frame) == 5 else None
-    if kind == 0xD9 or length < 2 or pos + 2 + length > size:
-      return None
+    length = int.from_bytes(data[pos + 2:pos + 4], 'big')
+    if length < 2 or pos + 2 + length > len(data):
+      return wh, False
+    if kind in _SOF:
+      if wh is not None:                                    # libjpeg refuses a second frame
+        return None, False
+      wh = (int.from_bytes(data[pos + 7:pos + 9], 'big'),
+            int.from_bytes(data[pos + 5:pos + 7], 'big'))
     pos += 2 + length
-  return None
+    if kind == 0xDA:                                        # a scan: find the next marker
+      while True:
+        pos = data.find(b'\xff', pos)
+        if pos < 0 or pos + 1 >= len(data):
+          return wh, False
+        after = data[pos + 1]
+        if after == 0 or 0xD0 <= after <= 0xD7:             # stuffed byte, restart marker
+          pos += 2
+        elif after == 0xFF:
+          pos += 1
+        else:
+          break
+  return wh, False
+
+
+def _png_ends(f, size: int) -> bool:
+  """Whether the chunks of a PNG, walked by their lengths, reach IEND within the file."""
+  pos = 8
+  for _ in range(1 << 20):
+    f.seek(pos)
+    head = f.read(8)
+    if len(head) < 8:
+      return False
+    pos += 12 + int.from_bytes(head[:4], 'big')
+    if head[4:8] == b'IEND':
+      return pos <= size
+  return False
 
 
 def _tiff_size(f, head: bytes):
+  """(w, h) of the first image of a TIFF; None if a size tag is missing or given twice
+  (libtiff keeps the first, a reader of the last would be fooled)."""
   order = 'little' if head[:2] == b'II' else 'big'
   f.seek(int.from_bytes(head[4:8], order))
   count = int.from_bytes(f.read(2), order)
@@ -56,43 +89,45 @@ def _tiff_size(f, head: bytes):
   for _ in range(min(count, 4096)):
     entry = f.read(12)
     if len(entry) < 12:
-      break
+      return None
     tag, kind = int.from_bytes(entry[:2], order), int.from_bytes(entry[2:4], order)
-    if tag in (256, 257) and kind in (3, 4):
+    if tag in (256, 257):
+      if tag in found or kind not in (3, 4):
+        return None
       found[tag] = int.from_bytes(entry[8:10] if kind == 3 else entry[8:12], order)
   return (found[256], found[257]) if len(found) == 2 else None
 
 
 def _pnm_size(head: bytes):
-  tokens, text = [], head[2:1024].decode('latin-1')
-  for line in text.splitlines():
-    tokens += line.split('#', 1)[0].split()
-    if len(tokens) >= 2:
-      break
-  try:
-    return int(tokens[0]), int(tokens[1])
-  except (IndexError, ValueError):
+  """(w, h) of a PNM / PFM header: ASCII whitespace between fields, `#` comments to the end
+  of the line; None if a comment could end at a CR as well as at the LF (readers differ)."""
+  def fields(line_ends: bytes):
+    text = re.sub(rb'#[^' + line_ends + rb']*', b' ', head[2:1024])
+    return text.split()[:2]   # bytes.split: ASCII whitespace only
+  tokens = fields(b'\n')
+  if tokens != fields(b'\n\r') or len(tokens) < 2 or not all(t.isdigit() for t in tokens):
     return None
+  return int(tokens[0]), int(tokens[1])
 
 
 def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
   """The (width, height) an image file's header declares, read before any decoding;
   ValueError naming the file if the header is not one of `IMAGE_FORMATS`, declares more
-  than `MAX_IMAGE_PIXELS` pixels, or a PNG / JPEG is cut short (no IEND chunk /
-  end-of-image marker in its last MiB)."""
+  than `MAX_IMAGE_PIXELS` pixels, or a PNG / JPEG is cut short (its chunks / marker
+  segments and scans, walked as a decoder does, end before IEND / the end-of-image marker)."""
   name = os.fspath(path)
   if not os.path.isfile(name):
     raise FileNotFoundError(f'cannot read image {name!r} (missing or not a file)')
   size = os.path.getsize(name)
   with open(name, 'rb') as f:
     head = f.read(_HEAD_BYTES)
-    f.seek(max(0, size - _TAIL_BYTES))
-    tail = f.read(_TAIL_BYTES)
-    wh, end = None, None
+    wh, ended = None, True
     if head.startswith(b'\x89PNG\r\n\x1a\n') and head[12:16] == b'IHDR':
-      wh, end = (int.from_bytes(head[16:20], 'big'), int.from_bytes(head[20:24], 'big')), b'IEND'
+      wh = int.from_bytes(head[16:20], 'big'), int.from_bytes(head[20:24], 'big')
+      ended = _png_ends(f, size)
     elif head.startswith(b'\xff\xd8'):
-      wh, end = _jpeg_size(f, size), b'\xff\xd9'
+      f.seek(0)
+      wh, ended = _jpeg_scan(f.read())   # the whole file: the decoder reads it all too
     elif head[:4] in (b'II*\x00', b'MM\x00*'):
       wh = _tiff_size(f, head)
     elif head[:2] == b'BM' and len(head) >= 26:
@@ -117,8 +152,9 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
   if wh[0] * wh[1] > MAX_IMAGE_PIXELS:
     raise ValueError(f'image {name!r} is {wh[0]} x {wh[1]} pixels, over the limit of '
                      f'{MAX_IMAGE_PIXELS:,} (resize it first)')
-  if end is not None and end not in tail:
-    raise ValueError(f'image {name!r} is truncated (no end marker): the file was cut short')
+  if not ended:
+    raise ValueError(f'image {name!r} is truncated (its structure ends before the end '
+                     'marker): the file was cut short')
   return wh
 
 
