@@ -69,6 +69,7 @@ def test_pairs_write_one_npz_per_pair_with_inliers(tmp_path, images, fixtures_di
     (['--pairs', 'binary.txt', '--output-dir', 'o'], r'--pairs binary.txt, line 2: not UTF-8 text'),
     (['--pairs', 'huge.txt', '--output-dir', 'o'], r'huge.txt: 67,108,865 bytes; at most'),
     (['--pairs', 'long.txt', '--output-dir', 'o'], r'long.txt, line 1: longer than 16,384 bytes'),
+    (['--pairs', 'bom.txt', '--output-dir', 'o'], r'line 1: \S*img/nope.png does not exist'),   # not \ufeffimg
     (['--pairs', 'pairs.txt', '--output-dir', 'img'], r'00000_im0_im1.npz would replace an input'),
     (['--pairs', 'pairs.txt', '--output-dir', 'pairs.txt'], 'is not a directory'),
     (['--pairs', 'pairs.txt', '--output-dir', 'o', '--ransac', 'affine'], 'invalid choice'),
@@ -84,6 +85,7 @@ def test_pairs_usage_errors_are_one_line(tmp_path, images, monkeypatch, capsys, 
   with open(tmp_path / 'huge.txt', 'wb') as f:   # sparse: 64 MiB + 1 byte of zeros
     f.truncate((64 << 20) + 1)
   (tmp_path / 'long.txt').write_text('ab ' * 20_000)   # one line of 20,000 fields
+  (tmp_path / 'bom.txt').write_bytes(b'\xef\xbb\xbfimg/im0.png img/nope.png\r\n')   # Notepad's UTF-8
   (tmp_path / 'img' / '00000_im0_im1.npz').symlink_to(tmp_path / 'img' / 'im0.png')
   for name in ('a.png', 'b.png'):
     cv2.imwrite(name, textured(48, 64, 0))

@@ -249,3 +249,22 @@ def test_image_headers_that_lie_are_read_as_decoders_read_them(tmp_path):
   (tmp_path / 'c.pgm').write_bytes(b'P5\n#\x85 1 1\n16384 16384\n255\n')
   with pytest.raises(ValueError, match='is 16384 x 16384 pixels'):
     io.check_image_file(tmp_path / 'c.pgm')
+
+
+def test_tiff_tiles_and_jpeg_scans_are_bounded(tmp_path):
+  """Third round: a TIFF whose one tile is 16384 x 16368 for a 1 x 1 image (libtiff fills the
+  whole tile: 1 GB), and a JPEG of 3,000 scans (23 s of decoding for 434 KB)."""
+  tag = lambda t, v: struct.pack('<HHII', t, 3, 1, v)
+  (tmp_path / 'tile.tif').write_bytes(b'II*\x00' + struct.pack('<IH', 8, 4) + tag(256, 1)
+                                      + tag(257, 1) + tag(322, 16384) + tag(323, 16368) + bytes(4))
+  with pytest.raises(ValueError, match='tile.tif.: broken header'):
+    io.check_image_file(tmp_path / 'tile.tif')
+  data = cv2.imencode('.jpg', np.zeros((16, 16), np.uint8))[1].tobytes()
+  sos = data.index(b'\xff\xda')
+  end = data.index(b'\xff\xd9', sos)
+  (tmp_path / 'scans.jpg').write_bytes(data[:sos] + data[sos:end] * 300 + b'\xff\xd9')
+  with pytest.raises(ValueError, match='scans.jpg.: broken header'):
+    io.check_image_file(tmp_path / 'scans.jpg')
+  progressive = cv2.imencode('.jpg', np.zeros((64, 48, 3), np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+  (tmp_path / 'p.jpg').write_bytes(progressive[1].tobytes())
+  assert io.check_image_file(tmp_path / 'p.jpg') == (48, 64)

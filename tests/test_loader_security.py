@@ -342,12 +342,31 @@ def test_the_pickle_sees_no_class_or_function():
     (pickle.EXT1 + b'\x01', 'opcode EXT1'),
     (pickle.PERSID + b'0\n', 'opcode PERSID'),
     (pickle.BINUNICODE8 + struct.pack('<Q', 1 << 40) + b'x', 'corrupt pickle'),  # declares 1 TB
-    (op_str('x') * 3, 'no state dict'),
+    (op_str('x') * 3, 'STOP at byte 20 leaves 3 values'),
+    # Below a MARK the stack is out of reach, as in CPython (each MARK a new frame).
+    (pickle.EMPTY_LIST + pickle.MARK + pickle.NONE + pickle.APPEND, 'stack underflow'),
+    (pickle.EMPTY_DICT + pickle.MARK, 'leaves 1 values and 1 MARKs'),
 ])
 def test_pickle_stream_is_scanned_before_it_runs(tmp_path, body, match):
   path = write_ckpt(tmp_path / 'stream.ckpt', pickle.PROTO + b'\x02' + body + pickle.STOP, raw=True)
   with pytest.raises(checkpoint.CheckpointError, match=match):
     checkpoint.read_torch_state_dict(path)
+
+
+def test_pickle_size_marks_and_archive_records(tmp_path):
+  """Third round: data.pkl is at most 4 MiB (a 64-MiB stream of MARKs ran 27 s), MARKs are
+  charged (a 191-KB one held 2.6x max_bytes), and a multi-disk end record is a named refusal."""
+  with zipfile.ZipFile(tmp_path / 'marks.ckpt', 'w', zipfile.ZIP_DEFLATED) as zf:
+    zf.writestr('archive/data.pkl', pickle.PROTO + b'\x02' + pickle.MARK * (8 << 20))
+  with pytest.raises(checkpoint.CheckpointError, match='data.pkl is 8,388,610 bytes; at most 4,194,304'):
+    checkpoint.read_torch_state_dict(tmp_path / 'marks.ckpt')
+  path = write_ckpt(tmp_path / 'm.ckpt', pickle.PROTO + b'\x02' + pickle.MARK * (3 << 20), raw=True)
+  with pytest.raises(checkpoint.CheckpointError, match='bytes of objects'):
+    checkpoint.read_torch_state_dict(path, max_bytes=64 * MiB)
+  locator = struct.pack('<4sIQI', b'PK\x06\x07', 1, 0, 2)          # "disk 1 of 2"
+  (tmp_path / 'disks.ckpt').write_bytes(locator + struct.pack('<4s4H2LH', b'PK\x05\x06', 0, 0, 0, 0, 0, 0, 0))
+  with pytest.raises(checkpoint.CheckpointError, match=r'disks.ckpt: broken zip archive \(BadZipFile'):
+    checkpoint.read_torch_state_dict(tmp_path / 'disks.ckpt')
 
 
 def test_pickle_object_budget(tmp_path):

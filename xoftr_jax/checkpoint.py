@@ -81,6 +81,7 @@ FORMAT_VERSION = 1
 DEFAULT_MAX_BYTES = 1 << 30       # file size, and tensor + storage bytes materialised
 MAX_ZIP_ENTRIES = 1 << 16         # the official checkpoint has 253
 MAX_NPZ_MEMBERS = 1 << 12         # the project's .npz of the full model: ~500
+MAX_PICKLE_BYTES = 4 << 20        # data.pkl (the official checkpoint's: 31 KB); ~2 s to run
 _MAX_DIRECTORY_FIELD = 1024       # a member's name, extra field or comment (torch's: < 64, 0, 0)
 MAX_INFLATE_RATIO = 100           # members over _RATIO_FREE_BYTES; torch never compresses
 _RATIO_FREE_BYTES = 1 << 20
@@ -187,6 +188,8 @@ def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfil
       end = zipfile._EndRecData(f)  # pylint: disable=protected-access
   except OSError as e:
     raise CheckpointError(f'{path}: cannot be read ({e})') from e
+  except Exception as e:  # BadZipFile (a multi-disk archive), struct errors of a broken record
+    raise CheckpointError(f'{path}: broken zip archive ({type(e).__name__}: {e})') from e
   if end is None:
     raise CheckpointError(f'{path} {not_zip}')
   _check_directory(path, end, limit)
@@ -533,7 +536,23 @@ class _Unpickler:
   def load(self):
     stack, marks, memo = [], [], []
 
+    def frame() -> int:
+      """Values above the last MARK: CPython gives each MARK a new, empty stack."""
+      return len(stack) - (marks[-1] if marks else 0)
+
+    def pop():
+      if frame() < 1:
+        raise CheckpointError('stack underflow (an opcode reaches below a MARK or the bottom)')
+      return stack.pop()
+
+    def top():
+      if frame() < 1:
+        raise CheckpointError('stack underflow (an opcode reaches below a MARK or the bottom)')
+      return stack[-1]
+
     def since_mark() -> list:
+      if not marks:
+        raise CheckpointError('an opcode that takes the values since a MARK, with no MARK')
       start = marks.pop()
       items = stack[start:]
       del stack[start:]
@@ -559,27 +578,31 @@ class _Unpickler:
         elif name == 'FRAME':
           pass
         elif name == 'STOP':
+          if marks or len(stack) != 1:
+            raise CheckpointError(f'STOP at byte {pos} leaves {len(stack)} values and '
+                                  f'{len(marks)} MARKs on the stack; one value expected')
           return stack.pop()
         elif name == 'MARK':
+          self._charge(_SLOT_COST)
           marks.append(len(stack))
         elif name == 'POP':
           if marks and marks[-1] == len(stack):
             marks.pop()
           else:
-            stack.pop()
+            pop()
         elif name == 'POP_MARK':
           since_mark()
         elif name == 'DUP':
-          push(stack[-1], _SLOT_COST)
+          push(top(), _SLOT_COST)
         elif name in ('BINPUT', 'LONG_BINPUT', 'MEMOIZE'):
           index = len(memo) if name == 'MEMOIZE' else arg
           if index > len(memo):
             raise CheckpointError(f'pickle memo index {index:,} at byte {pos} is out of order')
           if index == len(memo):
             self._charge(_SLOT_COST)
-            memo.append(stack[-1])
+            memo.append(top())
           else:
-            memo[index] = stack[-1]
+            memo[index] = top()
         elif name in ('BINGET', 'LONG_BINGET'):
           if arg >= len(memo):
             raise CheckpointError(f'pickle memo index {arg:,} at byte {pos} was never stored')
@@ -589,29 +612,29 @@ class _Unpickler:
           push((tuple if name == 'TUPLE' else list)(items), _VALUE_COST + _SLOT_COST * len(items))
         elif name in _TUPLE_N:
           n = _TUPLE_N[name]
-          if len(stack) < n:
-            raise IndexError('stack underflow')
+          if frame() < n:
+            raise CheckpointError('stack underflow (an opcode reaches below a MARK or the bottom)')
           items = stack[len(stack) - n:]
           del stack[len(stack) - n:]
           push(tuple(items), _VALUE_COST + _SLOT_COST * n)
         elif name in ('APPEND', 'APPENDS'):
-          items = since_mark() if name == 'APPENDS' else [stack.pop()]
-          if type(stack[-1]) is not list:
-            raise CheckpointError(f'{name} at byte {pos} on {_shown(stack[-1])}, not a list')
+          items = since_mark() if name == 'APPENDS' else [pop()]
+          if type(top()) is not list:
+            raise CheckpointError(f'{name} at byte {pos} on {_shown(top())}, not a list')
           self._charge(_SLOT_COST * len(items))
-          stack[-1].extend(items)
+          top().extend(items)
         elif name == 'DICT':
           items = since_mark()
           push({})
-          self._set_items(stack[-1], items, pos)
+          self._set_items(top(), items, pos)
         elif name in ('SETITEM', 'SETITEMS'):
-          items = since_mark() if name == 'SETITEMS' else [stack.pop(-2), stack.pop()]
-          self._set_items(stack[-1], items, pos)
+          items = since_mark() if name == 'SETITEMS' else [pop(), pop()][::-1]
+          self._set_items(top(), items, pos)
         elif name in ('GLOBAL', 'STACK_GLOBAL'):
           if name == 'GLOBAL':
             module, _, attr = arg.partition(' ')
           else:
-            attr, module = stack.pop(), stack.pop()
+            attr, module = pop(), pop()
           found = _GLOBALS.get((module, attr)) if type(module) is type(attr) is str else None
           if found is None:
             raise CheckpointError(
@@ -621,7 +644,7 @@ class _Unpickler:
                 'them with tools/convert_weights.py')
           push(found)
         elif name == 'REDUCE':
-          args, fn = stack.pop(), stack.pop()
+          args, fn = pop(), pop()
           if type(fn) is not _Global or type(args) is not tuple:
             raise CheckpointError(f'REDUCE at byte {pos} calls {_shown(fn)} with '
                                   f'{_shown(args)}; only the allowed globals are called')
@@ -629,14 +652,14 @@ class _Unpickler:
           push(fn(*args), _VALUE_COST + sum(4 * _SLOT_COST * len(a) for a in args
                                             if type(a) in (tuple, list, dict, _StateDict)))
         elif name == 'BUILD':
-          state = stack.pop()
-          if not (type(stack[-1]) is _StateDict and type(state) in (dict, _StateDict)
+          state = pop()
+          if not (type(top()) is _StateDict and type(state) in (dict, _StateDict)
                   and len(state) <= 1 and set(state) <= {'_metadata'}):
-            raise CheckpointError(f'BUILD at byte {pos} sets the state of {_shown(stack[-1])} '
+            raise CheckpointError(f'BUILD at byte {pos} sets the state of {_shown(top())} '
                                   f'to {_shown(state)}; only an OrderedDict\'s _metadata is '
                                   'accepted (and dropped)')
         elif name == 'BINPERSID':
-          push(self.archive.storage(stack.pop()))
+          push(self.archive.storage(pop()))
         else:
           raise CheckpointError(f'pickle opcode {name} at byte {pos} is not used by tensor '
                                 'checkpoints; refused')
@@ -669,9 +692,10 @@ def _read_torch(zf: zipfile.ZipFile, limit: int) -> dict[str, np.ndarray]:
   if sys.byteorder != 'little':
     raise CheckpointError('torch checkpoints are read on little-endian machines only')
   info = zf.getinfo(pkl[0])
-  if info.file_size > limit // 16:
-    raise CheckpointError(f'data.pkl is {info.file_size:,} bytes; at most {limit // 16:,} '
-                          '(max_bytes / 16) are read')
+  most = min(limit // 16, MAX_PICKLE_BYTES)
+  if info.file_size > most:
+    raise CheckpointError(f'data.pkl is {info.file_size:,} bytes; at most {most:,} are read '
+                          '(the official checkpoint\'s is 31 KB)')
   data = _read_member(zf, info, info.file_size).tobytes()
   obj = _Unpickler(data, _Archive(zf, prefix, limit), limit // 4).load()
   del data

@@ -131,11 +131,12 @@ def read_pairs(path: str) -> list[tuple[str, str]]:
         raise UsageError(f'--pairs {path}: over {MAX_PAIRS_FILE_BYTES:,} bytes')
       if len(raw) > MAX_PAIRS_LINE_BYTES:   # before .split() makes a string of each field
         raise UsageError(f'--pairs {path}, line {n}: longer than {MAX_PAIRS_LINE_BYTES:,} bytes')
-      try:
-        line = raw.decode('utf-8')
+      try:   # a byte-order mark (Notepad's UTF-8) is dropped
+        line = raw.decode('utf-8-sig' if n == 1 else 'utf-8')
       except UnicodeDecodeError:
         raise UsageError(f'--pairs {path}, line {n}: not UTF-8 text') from None
-      fields = line.split('#', 1)[0].split()
+      fields = line.split('#', 1)[0].encode().split()   # ASCII whitespace only (not U+3000)
+      fields = [f.decode() for f in fields]
       if not fields:
         continue
       if len(fields) != 2:

@@ -23,16 +23,18 @@ _HEAD_BYTES = 1 << 16
 
 
 _SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # start-of-frame markers
+_FF_RUN = re.compile(rb'\xff+')
+MAX_JPEG_SCANS = 256          # a progressive JPEG has ~10; each costs a pass over the image
+MAX_IMAGE_FILE_BYTES = 1 << 30
 
 
 def _jpeg_scan(data: bytes):
   """((w, h) of the frame or None, whether the end-of-image marker is reached), walking the
   marker segments by their lengths and the entropy-coded data after each scan to its next
   marker, as a decoder does: an FF D9 inside a comment or thumbnail does not count."""
-  pos, wh = 2, None
+  pos, wh, scans = 2, None, 0
   for _ in range(1 << 16):
-    while data[pos:pos + 2] == b'\xff\xff':                 # fill bytes
-      pos += 1
+    pos = _FF_RUN.match(data, pos).end() - 1 if data[pos:pos + 2] == b'\xff\xff' else pos  # fill
     if data[pos:pos + 1] != b'\xff' or pos + 1 >= len(data):
       return wh, False
     kind = data[pos + 1]
@@ -51,6 +53,9 @@ def _jpeg_scan(data: bytes):
             int.from_bytes(data[pos + 5:pos + 7], 'big'))
     pos += 2 + length
     if kind == 0xDA:                                        # a scan: find the next marker
+      scans += 1
+      if scans > MAX_JPEG_SCANS:                            # each one a pass over every block
+        return None, False
       while True:
         pos = data.find(b'\xff', pos)
         if pos < 0 or pos + 1 >= len(data):
@@ -59,7 +64,7 @@ def _jpeg_scan(data: bytes):
         if after == 0 or 0xD0 <= after <= 0xD7:             # stuffed byte, restart marker
           pos += 2
         elif after == 0xFF:
-          pos += 1
+          pos = _FF_RUN.match(data, pos).end() - 1
         else:
           break
   return wh, False
@@ -81,7 +86,8 @@ def _png_ends(f, size: int) -> bool:
 
 def _tiff_size(f, head: bytes):
   """(w, h) of the first image of a TIFF; None if a size tag is missing or given twice
-  (libtiff keeps the first, a reader of the last would be fooled)."""
+  (libtiff keeps the first, a reader of the last would be fooled), more than 4 samples a
+  pixel, or a tile far larger than the image (libtiff decodes whole tiles)."""
   order = 'little' if head[:2] == b'II' else 'big'
   f.seek(int.from_bytes(head[4:8], order))
   count = int.from_bytes(f.read(2), order)
@@ -91,11 +97,17 @@ def _tiff_size(f, head: bytes):
     if len(entry) < 12:
       return None
     tag, kind = int.from_bytes(entry[:2], order), int.from_bytes(entry[2:4], order)
-    if tag in (256, 257):
+    if tag in (256, 257, 277, 322, 323):   # width, length, samples per pixel, tile width, length
       if tag in found or kind not in (3, 4):
         return None
       found[tag] = int.from_bytes(entry[8:10] if kind == 3 else entry[8:12], order)
-  return (found[256], found[257]) if len(found) == 2 else None
+  if 256 not in found or 257 not in found or found.get(277, 1) > 4:
+    return None
+  w, h = found[256], found[257]
+  tile = found.get(322, 0) * found.get(323, 0)   # libtiff fills a whole tile, whatever the image
+  if (322 in found) != (323 in found) or tile > max(4 * w * h, 1 << 16):
+    return None
+  return w, h
 
 
 def _pnm_size(head: bytes):
@@ -119,6 +131,8 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
   if not os.path.isfile(name):
     raise FileNotFoundError(f'cannot read image {name!r} (missing or not a file)')
   size = os.path.getsize(name)
+  if size > MAX_IMAGE_FILE_BYTES:
+    raise ValueError(f'image {name!r}: {size:,} bytes, over the limit of {MAX_IMAGE_FILE_BYTES:,}')
   with open(name, 'rb') as f:
     head = f.read(_HEAD_BYTES)
     wh, ended = None, True
@@ -148,7 +162,8 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
     else:
       raise ValueError(f'image {name!r}: not a format this reader takes ({IMAGE_FORMATS})')
   if wh is None or min(wh) < 1:
-    raise ValueError(f'image {name!r}: broken header (no image size)')
+    raise ValueError(f'image {name!r}: broken header (no image size, a size given twice, a '
+                     'TIFF tile far larger than the image, or more than 256 JPEG scans)')
   if wh[0] * wh[1] > MAX_IMAGE_PIXELS:
     raise ValueError(f'image {name!r} is {wh[0]} x {wh[1]} pixels, over the limit of '
                      f'{MAX_IMAGE_PIXELS:,} (resize it first)')
