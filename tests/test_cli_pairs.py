@@ -70,6 +70,7 @@ def test_pairs_write_one_npz_per_pair_with_inliers(tmp_path, images, fixtures_di
     (['--pairs', 'huge.txt', '--output-dir', 'o'], r'huge.txt: 67,108,865 bytes; at most'),
     (['--pairs', 'long.txt', '--output-dir', 'o'], r'long.txt, line 1: longer than 16,384 bytes'),
     (['--pairs', 'bom.txt', '--output-dir', 'o'], r'line 1: \S*img/nope.png does not exist'),   # not \ufeffimg
+    (['--pairs', 'many.txt', '--output-dir', 'o'], r'line 100001: more than 100,000 pairs'),
     (['--pairs', 'pairs.txt', '--output-dir', 'img'], r'00000_im0_im1.npz would replace an input'),
     (['--pairs', 'pairs.txt', '--output-dir', 'pairs.txt'], 'is not a directory'),
     (['--pairs', 'pairs.txt', '--output-dir', 'o', '--ransac', 'affine'], 'invalid choice'),
@@ -86,6 +87,7 @@ def test_pairs_usage_errors_are_one_line(tmp_path, images, monkeypatch, capsys, 
     f.truncate((64 << 20) + 1)
   (tmp_path / 'long.txt').write_text('ab ' * 20_000)   # one line of 20,000 fields
   (tmp_path / 'bom.txt').write_bytes(b'\xef\xbb\xbfimg/im0.png img/nope.png\r\n')   # Notepad's UTF-8
+  (tmp_path / 'many.txt').write_text('img/im0.png img/im1.png\n' * 100_001)
   (tmp_path / 'img' / '00000_im0_im1.npz').symlink_to(tmp_path / 'img' / 'im0.png')
   for name in ('a.png', 'b.png'):
     cv2.imwrite(name, textured(48, 64, 0))

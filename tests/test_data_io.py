@@ -259,6 +259,10 @@ def test_tiff_tiles_and_jpeg_scans_are_bounded(tmp_path):
                                       + tag(257, 1) + tag(322, 16384) + tag(323, 16368) + bytes(4))
   with pytest.raises(ValueError, match='tile.tif.: broken header'):
     io.check_image_file(tmp_path / 'tile.tif')
+  (tmp_path / 'tile4.tif').write_bytes(b'II*\x00' + struct.pack('<IH', 8, 4) + tag(256, 4096)
+                                       + tag(257, 4096) + tag(322, 8192) + tag(323, 8192) + bytes(4))
+  with pytest.raises(ValueError, match='tile4.tif.: broken header'):   # 4x the image (round 4)
+    io.check_image_file(tmp_path / 'tile4.tif')
   data = cv2.imencode('.jpg', np.zeros((16, 16), np.uint8))[1].tobytes()
   sos = data.index(b'\xff\xda')
   end = data.index(b'\xff\xd9', sos)
@@ -268,3 +272,15 @@ def test_tiff_tiles_and_jpeg_scans_are_bounded(tmp_path):
   progressive = cv2.imencode('.jpg', np.zeros((64, 48, 3), np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
   (tmp_path / 'p.jpg').write_bytes(progressive[1].tobytes())
   assert io.check_image_file(tmp_path / 'p.jpg') == (48, 64)
+
+
+def test_jpeg_scan_data_is_searched_not_stepped(tmp_path):
+  """Fourth round: stuffed FF 00 pairs and restart markers in a scan are skipped by one
+  search (stepping over 10 M of them took 6 s), and a scan still ends at its real marker."""
+  data = cv2.imencode('.jpg', np.zeros((8, 8), np.uint8))[1].tobytes()
+  end = data.rindex(b'\xff\xd9')
+  (tmp_path / 'stuffed.jpg').write_bytes(data[:end] + b'\xff\x00\xff\xd3' * 500_000 + data[end:])
+  assert io.check_image_file(tmp_path / 'stuffed.jpg') == (8, 8)
+  (tmp_path / 'cut.jpg').write_bytes(data[:end] + b'\xff\x00' * 500_000)
+  with pytest.raises(ValueError, match="cut.jpg' is truncated"):
+    io.check_image_file(tmp_path / 'cut.jpg')

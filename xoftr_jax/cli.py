@@ -108,9 +108,10 @@ def _check_input(flag: str, path) -> None:
     raise UsageError(f'{flag} {path}: does not exist or is not a file')
 
 
-MAX_PAIRS = 1_000_000            # pairs in one --pairs file
+MAX_PAIRS = 100_000              # pairs in one --pairs file (~3 s to check)
 MAX_PAIRS_FILE_BYTES = 64 << 20   # its size (split larger lists)
 MAX_PAIRS_LINE_BYTES = 1 << 14    # one line: two paths
+MAX_PAIRS_PATH_CHARS = 1 << 26    # all their paths, joined to the file's directory
 
 
 def read_pairs(path: str) -> list[tuple[str, str]]:
@@ -123,7 +124,7 @@ def read_pairs(path: str) -> list[tuple[str, str]]:
   if file.stat().st_size > MAX_PAIRS_FILE_BYTES:
     raise UsageError(f'--pairs {path}: {file.stat().st_size:,} bytes; at most '
                      f'{MAX_PAIRS_FILE_BYTES:,} are read (split the file)')
-  pairs, read = [], 0
+  pairs, read, chars = [], 0, 0
   with open(file, 'rb') as f:
     for n, raw in enumerate(iter(lambda: f.readline(MAX_PAIRS_LINE_BYTES + 1), b''), 1):
       read += len(raw)
@@ -143,6 +144,10 @@ def read_pairs(path: str) -> list[tuple[str, str]]:
         raise UsageError(f'--pairs {path}, line {n}: expected two image paths, got '
                          f'{len(fields)} fields')
       pair = tuple(str(file.parent / f) for f in fields)
+      chars += len(pair[0]) + len(pair[1])
+      if chars > MAX_PAIRS_PATH_CHARS:   # a deep directory makes each field a long path
+        raise UsageError(f'--pairs {path}, line {n}: the paths so far take more than '
+                         f'{MAX_PAIRS_PATH_CHARS:,} characters (split the file)')
       for image in pair:
         if not pathlib.Path(image).is_file():
           shown = image if image.isprintable() and len(image) < 300 else repr(image)[:300]

@@ -24,6 +24,7 @@ _HEAD_BYTES = 1 << 16
 
 _SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # start-of-frame markers
 _FF_RUN = re.compile(rb'\xff+')
+_NEXT_MARKER = re.compile(rb'\xff(?![\x00\xd0-\xd7\xff])')
 MAX_JPEG_SCANS = 256          # a progressive JPEG has ~10; each costs a pass over the image
 MAX_IMAGE_FILE_BYTES = 1 << 30
 
@@ -56,17 +57,10 @@ def _jpeg_scan(data: bytes):
       scans += 1
       if scans > MAX_JPEG_SCANS:                            # each one a pass over every block
         return None, False
-      while True:
-        pos = data.find(b'\xff', pos)
-        if pos < 0 or pos + 1 >= len(data):
-          return wh, False
-        after = data[pos + 1]
-        if after == 0 or 0xD0 <= after <= 0xD7:             # stuffed byte, restart marker
-          pos += 2
-        elif after == 0xFF:
-          pos = _FF_RUN.match(data, pos).end() - 1
-        else:
-          break
+      marker = _NEXT_MARKER.search(data, pos)   # not a stuffed FF 00, a restart or a fill
+      if marker is None:
+        return wh, False
+      pos = marker.start()
   return wh, False
 
 
@@ -105,7 +99,7 @@ def _tiff_size(f, head: bytes):
     return None
   w, h = found[256], found[257]
   tile = found.get(322, 0) * found.get(323, 0)   # libtiff fills a whole tile, whatever the image
-  if (322 in found) != (323 in found) or tile > max(4 * w * h, 1 << 16):
+  if (322 in found) != (323 in found) or tile > max(w * h, 1 << 20):
     return None
   return w, h
 
