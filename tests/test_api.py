@@ -59,7 +59,7 @@ def test_bad_images_are_named(tmp_path, monkeypatch, bad, error, match):
 
 def test_unreadable_image_file(tmp_path):
   (tmp_path / 'broken.jpg').write_text('not an image')
-  with pytest.raises(ValueError, match='could not be read'):
+  with pytest.raises(ValueError, match="broken.jpg': not a format this reader takes"):
     api.load_image(tmp_path / 'broken.jpg')
 
 

@@ -230,7 +230,7 @@ def test_hostile_image_files_are_refused_before_decoding(tmp_path):
 
 
 def test_image_headers_that_lie_are_read_as_decoders_read_them(tmp_path):
-  """Second-round attacks: an FF D9 in a JPEG comment does not end the file (the marker walk
+  """An FF D9 in a JPEG comment does not end the file (the marker walk
   skips segments by length), a TIFF size tag given twice is refused (libtiff keeps the first),
   a PNM comment ends at LF only, never at \\x85 (str.splitlines would)."""
   image = np.random.default_rng(1).integers(0, 256, (64, 64), np.uint8)
@@ -244,7 +244,7 @@ def test_image_headers_that_lie_are_read_as_decoders_read_them(tmp_path):
   tag = lambda t, v: struct.pack('<HHII', t, 3, 1, v)
   (tmp_path / 'dup.tif').write_bytes(b'II*\x00' + struct.pack('<IH', 8, 3) + tag(256, 16384)
                                      + tag(257, 16384) + tag(256, 1) + bytes(4))
-  with pytest.raises(ValueError, match='dup.tif.: broken header'):
+  with pytest.raises(ValueError, match='dup.tif.: broken or refused header'):
     io.check_image_file(tmp_path / 'dup.tif')
   (tmp_path / 'c.pgm').write_bytes(b'P5\n#\x85 1 1\n16384 16384\n255\n')
   with pytest.raises(ValueError, match='is 16384 x 16384 pixels'):
@@ -252,22 +252,22 @@ def test_image_headers_that_lie_are_read_as_decoders_read_them(tmp_path):
 
 
 def test_tiff_tiles_and_jpeg_scans_are_bounded(tmp_path):
-  """Third round: a TIFF whose one tile is 16384 x 16368 for a 1 x 1 image (libtiff fills the
+  """A TIFF whose one tile is 16384 x 16368 for a 1 x 1 image (libtiff fills the
   whole tile: 1 GB), and a JPEG of 3,000 scans (23 s of decoding for 434 KB)."""
   tag = lambda t, v: struct.pack('<HHII', t, 3, 1, v)
   (tmp_path / 'tile.tif').write_bytes(b'II*\x00' + struct.pack('<IH', 8, 4) + tag(256, 1)
                                       + tag(257, 1) + tag(322, 16384) + tag(323, 16368) + bytes(4))
-  with pytest.raises(ValueError, match='tile.tif.: broken header'):
+  with pytest.raises(ValueError, match='tile.tif.: broken or refused header'):
     io.check_image_file(tmp_path / 'tile.tif')
   (tmp_path / 'tile4.tif').write_bytes(b'II*\x00' + struct.pack('<IH', 8, 4) + tag(256, 4096)
                                        + tag(257, 4096) + tag(322, 8192) + tag(323, 8192) + bytes(4))
-  with pytest.raises(ValueError, match='tile4.tif.: broken header'):   # 4x the image (round 4)
+  with pytest.raises(ValueError, match='tile4.tif.: broken or refused header'):   # 4x the image
     io.check_image_file(tmp_path / 'tile4.tif')
   data = cv2.imencode('.jpg', np.zeros((16, 16), np.uint8))[1].tobytes()
   sos = data.index(b'\xff\xda')
   end = data.index(b'\xff\xd9', sos)
   (tmp_path / 'scans.jpg').write_bytes(data[:sos] + data[sos:end] * 300 + b'\xff\xd9')
-  with pytest.raises(ValueError, match='scans.jpg.: broken header'):
+  with pytest.raises(ValueError, match='scans.jpg.: broken or refused header'):
     io.check_image_file(tmp_path / 'scans.jpg')
   progressive = cv2.imencode('.jpg', np.zeros((64, 48, 3), np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
   (tmp_path / 'p.jpg').write_bytes(progressive[1].tobytes())
@@ -275,7 +275,7 @@ def test_tiff_tiles_and_jpeg_scans_are_bounded(tmp_path):
 
 
 def test_jpeg_scan_data_is_searched_not_stepped(tmp_path):
-  """Fourth round: stuffed FF 00 pairs and restart markers in a scan are skipped by one
+  """Stuffed FF 00 pairs and restart markers in a scan are skipped by one
   search (stepping over 10 M of them took 6 s), and a scan still ends at its real marker."""
   data = cv2.imencode('.jpg', np.zeros((8, 8), np.uint8))[1].tobytes()
   end = data.rindex(b'\xff\xd9')

@@ -354,7 +354,7 @@ def test_pickle_stream_is_scanned_before_it_runs(tmp_path, body, match):
 
 
 def test_pickle_size_marks_and_archive_records(tmp_path):
-  """Third round: data.pkl is at most 4 MiB (a 64-MiB stream of MARKs ran 27 s), MARKs are
+  """data.pkl is at most 4 MiB (a 64-MiB stream of MARKs ran 27 s), MARKs are
   charged (a 191-KB one held 2.6x max_bytes), and a multi-disk end record is a named refusal."""
   with zipfile.ZipFile(tmp_path / 'marks.ckpt', 'w', zipfile.ZIP_DEFLATED) as zf:
     zf.writestr('archive/data.pkl', pickle.PROTO + b'\x02' + pickle.MARK * (8 << 20))
@@ -541,7 +541,7 @@ def bombs(tmp_path_factory):
   files['Counter copies'] = (write_ckpt(d / 'counter.ckpt', pickled(_counter_copies(2000, 20_000)),
                                         raw=True), 64 * MiB)
   files['Counter copies, stale memo'] = (write_ckpt(d / 'stale.ckpt', pickled(
-      _stale_counter_copies(3000, 20_000)), raw=True), 64 * MiB)    # 26x max_bytes in round 2
+      _stale_counter_copies(3000, 20_000)), raw=True), 64 * MiB)    # loaded at 26x max_bytes once
   lying = _bomb_ckpt(d / 'lying.ckpt', 32 * MiB, 4)
   _patch_sizes(lying, 'archive/data/0', 16)     # headers say 16 bytes, the stream inflates to 128 MiB
   files['zip bomb, headers lie'] = (lying, None)

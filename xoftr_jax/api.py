@@ -102,7 +102,7 @@ def load_image(image: ImageLike) -> np.ndarray:
       raise FileNotFoundError(f'image {path} does not exist')
     try:
       return io.read_gray_unit(path)
-    except (FileNotFoundError, ValueError) as e:
+    except FileNotFoundError as e:
       raise ValueError(f'image {path} could not be read: {e}') from e
   arr = np.asarray(image)
   if arr.size == 0:

@@ -14,8 +14,8 @@ what that promises and what it does not):
   declares.
 * the pickle: run by the reader's own pickle machine (`_Unpickler`, not
   `pickle.Unpickler`): only the opcodes of plain data, memo indices in order,
-  64-bit ints, string or int dict keys, every value charged as made within a
-  quarter of `max_bytes`, nothing of the file hashed, compared or printed whole.
+  64-bit ints, string or int dict keys (no container is ever hashed), every value
+  charged as made within a quarter of `max_bytes`, nothing printed whole.
   It resolves only `_rebuild_tensor_v2`, `OrderedDict`, `Counter` (a MultiStepLR's
   milestones) and the float/int/bool storage types, what a Lightning checkpoint
   needs; each to an opaque object (`_Sealed`) that takes no attributes and
@@ -52,12 +52,10 @@ the stored config are validated against a schema (`config_utils.on_defaults`).
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import math
 import os
 import pathlib
-import pickle
 import pickletools
 import re
 import struct
@@ -181,7 +179,7 @@ def _file_size(path: pathlib.Path, limit: int, what: str) -> int:
 
 def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfile.ZipFile:
   """The archive at `path`, its size and directory checked before zipfile parses it."""
-  size = _file_size(path, limit, what)
+  _file_size(path, limit, what)
   try:
     with open(path, 'rb') as f:
       # The end record zipfile itself reads: number of members and directory size.
@@ -962,9 +960,16 @@ def from_torch_state_dict(state: Mapping[str, np.ndarray], template: Mapping[str
 
 def _check_variable_keys(keys, source: str) -> None:
   """Flat '/'-joined variable paths: plain names under a known collection, no path both
-  a leaf and a module (which would make one overwrite the other)."""
+  a leaf and a module (which would make one overwrite the other), and what the archive
+  limits of `load` allow (so `save` refuses what `load` would): at most
+  `MAX_NPZ_MEMBERS` - 1 keys of at most `_MAX_DIRECTORY_FIELD` - 4 characters."""
   keys = set(keys)
+  if len(keys) >= MAX_NPZ_MEMBERS:
+    raise CheckpointError(f'{source}: {len(keys):,} variables; at most {MAX_NPZ_MEMBERS - 1:,}')
   for key in sorted(keys):
+    if len(key) > _MAX_DIRECTORY_FIELD - len('.npy'):
+      raise CheckpointError(f'{source}: {_shown(key)} is longer than '
+                            f'{_MAX_DIRECTORY_FIELD - len(".npy")} characters')
     parts = key.split('/')
     if (len(parts) < 2 or len(parts) > _MAX_NDIM or parts[0] not in COLLECTIONS
         or not all(re.fullmatch(r'\w{1,128}', p, re.ASCII) for p in parts)):
@@ -1108,9 +1113,7 @@ def _npz_array(zf: zipfile.ZipFile, info, shape, fortran, dtype) -> np.ndarray:
 
 
 def _read_header(zf, members) -> dict | None:
-  if FORMAT_KEY not in members:
-    raise CheckpointError(f'npz without the {FORMAT_KEY} header; not an xoftr-jax weights file')
-  try:
+  try:   # members holds FORMAT_KEY (_npz_members)
     text = str(_npz_array(zf, *members[FORMAT_KEY])[()])
     header = json.loads(text)
   except CheckpointError:

@@ -156,8 +156,9 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
     else:
       raise ValueError(f'image {name!r}: not a format this reader takes ({IMAGE_FORMATS})')
   if wh is None or min(wh) < 1:
-    raise ValueError(f'image {name!r}: broken header (no image size, a size given twice, a '
-                     'TIFF tile far larger than the image, or more than 256 JPEG scans)')
+    raise ValueError(f'image {name!r}: broken or refused header (no image size, a size given '
+                     f'twice, a second JPEG frame or more than {MAX_JPEG_SCANS} scans, a TIFF tile '
+                     'larger than the image or more than 4 samples a pixel)')
   if wh[0] * wh[1] > MAX_IMAGE_PIXELS:
     raise ValueError(f'image {name!r} is {wh[0]} x {wh[1]} pixels, over the limit of '
                      f'{MAX_IMAGE_PIXELS:,} (resize it first)')
