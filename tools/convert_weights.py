@@ -57,7 +57,7 @@ def _convert(args) -> None:
   source = pathlib.Path(args.input)
   if not source.exists():
     raise cli.UsageError(f'{source}: does not exist')
-  cli.check_output('output', args.output, [source] + ([args.config] if args.config else []))
+  cli.check_output('output', args.output, [source, args.config])
   overrides = dict(config_utils.parse_override(item) for item in args.set)
   if source.is_dir():
     if args.config:

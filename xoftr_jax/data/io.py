@@ -270,9 +270,7 @@ def read_thermal(path: str | os.PathLike) -> np.ndarray:
   Feed the result to `normalize_thermal` for a uint8 or [0, 1] image.
   """
   name = os.fspath(path)
-  if not os.path.isfile(name):
-    raise FileNotFoundError(f'cannot read image {name!r} (missing)')
-  check_image_file(name)
+  check_image_file(name)   # FileNotFoundError when missing, ValueError when refused
   image = cv2.imread(name, cv2.IMREAD_ANYDEPTH)
   if image is None:
     raise ValueError(f'image {name!r} could not be read (not an image format OpenCV knows)')
