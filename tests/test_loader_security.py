@@ -910,6 +910,21 @@ def test_cli_bad_flags_and_outputs_before_any_work(tmp_path, images, capsys, mon
   assert re.search(match if '|' in match else re.escape(match), err), err
 
 
+def test_same_file_is_one_notion_for_existing_and_unwritten_paths(tmp_path):
+  """Outputs are compared with inputs (and with each other) one way: the same (device, inode)
+  when both exist (hard and symbolic links), the same resolved path when one is not written."""
+  a = tmp_path / 'a.png'
+  a.write_bytes(b'x')
+  (tmp_path / 'hard.png').hardlink_to(a)
+  (tmp_path / 'soft.png').symlink_to(a)
+  (tmp_path / 'd').mkdir()
+  (tmp_path / 'b.png').write_bytes(b'x')   # same bytes, another file
+  assert cli.same_file(a, tmp_path / 'hard.png') and cli.same_file(tmp_path / 'soft.png', a)
+  assert cli.same_file(tmp_path / 'new.npz', tmp_path / 'd' / '..' / 'new.npz')
+  assert not cli.same_file(a, tmp_path / 'b.png')
+  assert not cli.same_file(tmp_path / 'new.npz', tmp_path / 'other.npz')
+
+
 def test_convert_tool_refuses_cleanly(tmp_path, load_tool, capsys):
   tool = load_tool('convert_weights')
   hostile = write_ckpt(tmp_path / 'h.ckpt', _ATTACKS['rebuild-name'])

@@ -139,11 +139,11 @@ def _check_extent(shape: tuple, itemsize: int, limit: int, what: str) -> None:
   """Refuses a shape whose non-zero sides multiply past `limit` bytes: an empty array of
   shape (0, 2**62) is as unmakeable for numpy as a full one."""
   if math.prod(max(n, 1) for n in shape) * itemsize > limit:
-    raise CheckpointError(f'{what}: shape {_shown(shape)} of {itemsize}-byte elements is over '
+    raise CheckpointError(f'{what}: shape {shown(shape)} of {itemsize}-byte elements is over '
                           f'the {limit:,}-byte limit (max_bytes), its empty sides counted as 1')
 
 
-def _shown(value, width: int = 200) -> str:
+def shown(value, width: int = 200) -> str:
   """`value` for an error message, built in time and memory bounded by `width`: a string
   cut, then escaped if not printable (names from a file may hold terminal escapes or be
   megabytes long); a number or a tuple of a few numbers as it is; anything else by its type
@@ -423,13 +423,13 @@ def _rebuild_tensor(storage, offset, size, stride, requires_grad=False, backward
                     metadata=None, *extra):
   """`torch._utils._rebuild_tensor_v2`: validates the view, reads nothing."""
   if type(storage) is not _Storage:
-    raise CheckpointError(f'_rebuild_tensor_v2 is given {_shown(storage)} instead of a storage of '
+    raise CheckpointError(f'_rebuild_tensor_v2 is given {shown(storage)} instead of a storage of '
                           'the archive')
   if not _is_index(offset):
-    raise CheckpointError(f'tensor of {storage!r}: offset {_shown(offset)} is not a non-negative int')
+    raise CheckpointError(f'tensor of {storage!r}: offset {shown(offset)} is not a non-negative int')
   if (type(size) is not tuple or type(stride) is not tuple or len(size) != len(stride)
       or len(size) > _MAX_NDIM or not all(_is_index(n) for n in size + stride)):
-    raise CheckpointError(f'tensor of {storage!r}: size {_shown(size)} / stride {_shown(stride)} are not '
+    raise CheckpointError(f'tensor of {storage!r}: size {shown(size)} / stride {shown(stride)} are not '
                           f'tuples of at most {_MAX_NDIM} non-negative ints of equal length')
   if (type(requires_grad) is not bool or extra or type(backward_hooks) not in (dict, _StateDict)
       or backward_hooks or metadata not in (None, {})):
@@ -461,14 +461,14 @@ class _Archive:
 
   def storage(self, pid) -> _Storage:
     if not (type(pid) is tuple and len(pid) == 5 and pid[0] == 'storage'):
-      raise CheckpointError(f'unsupported persistent id {_shown(pid)}')
+      raise CheckpointError(f'unsupported persistent id {shown(pid)}')
     _, storage_type, key, location, numel = pid
     if type(storage_type) is not _StorageType:
-      raise CheckpointError(f'unsupported storage type {_shown(storage_type)}')
+      raise CheckpointError(f'unsupported storage type {shown(storage_type)}')
     if type(key) is not str or not re.fullmatch(r'\w{1,64}', key, re.ASCII):
-      raise CheckpointError(f'storage key {_shown(key)} is not a plain name')
+      raise CheckpointError(f'storage key {shown(key)} is not a plain name')
     if type(location) is not str or not _is_index(numel):
-      raise CheckpointError(f'storage {key}: location {_shown(location)} / size {_shown(numel)} '
+      raise CheckpointError(f'storage {key}: location {shown(location)} / size {shown(numel)} '
                             'are not a string and a non-negative int')
     if key in self.storages:
       known = self.storages[key]
@@ -508,7 +508,7 @@ class _Unpickler:
   dict: its contents, a scheduler's milestones, are not read). Dict keys are strings or
   64-bit ints, so no tuple or other container is ever hashed; BUILD is accepted only to set
   the `_metadata` of an OrderedDict, and dropped; nothing of the file is ever walked whole,
-  compared or printed (errors use `_shown`). Time and memory are linear in the stream.
+  compared or printed (errors use `shown`). Time and memory are linear in the stream.
   """
 
   def __init__(self, data: bytes, archive: _Archive, budget: int):
@@ -522,13 +522,13 @@ class _Unpickler:
 
   def _set_items(self, target, items: list, pos: int) -> None:
     if type(target) not in (dict, _StateDict):
-      raise CheckpointError(f'SETITEM(S) at byte {pos} on {_shown(target)}, not a dict')
+      raise CheckpointError(f'SETITEM(S) at byte {pos} on {shown(target)}, not a dict')
     if len(items) % 2:
       raise CheckpointError(f'SETITEMS at byte {pos} with an odd number of items')
     self._charge(4 * _SLOT_COST * len(items))
     for key, value in zip(items[::2], items[1::2]):
       if type(key) not in (str, int):
-        raise CheckpointError(f'dict key {_shown(key)} at byte {pos} is not a string or an int')
+        raise CheckpointError(f'dict key {shown(key)} at byte {pos} is not a string or an int')
       target[key] = value
 
   def load(self):
@@ -618,7 +618,7 @@ class _Unpickler:
         elif name in ('APPEND', 'APPENDS'):
           items = since_mark() if name == 'APPENDS' else [pop()]
           if type(top()) is not list:
-            raise CheckpointError(f'{name} at byte {pos} on {_shown(top())}, not a list')
+            raise CheckpointError(f'{name} at byte {pos} on {shown(top())}, not a list')
           self._charge(_SLOT_COST * len(items))
           top().extend(items)
         elif name == 'DICT':
@@ -636,7 +636,7 @@ class _Unpickler:
           found = _GLOBALS.get((module, attr)) if type(module) is type(attr) is str else None
           if found is None:
             raise CheckpointError(
-                f'refusing to unpickle the global {_shown(module)}.{_shown(attr)}. Only '
+                f'refusing to unpickle the global {shown(module)}.{shown(attr)}. Only '
                 'tensor state dicts are read (no code from checkpoint files is executed); save '
                 'the weights with torch.save({"state_dict": model.state_dict()}) or convert '
                 'them with tools/convert_weights.py')
@@ -644,8 +644,8 @@ class _Unpickler:
         elif name == 'REDUCE':
           args, fn = pop(), pop()
           if type(fn) is not _Global or type(args) is not tuple:
-            raise CheckpointError(f'REDUCE at byte {pos} calls {_shown(fn)} with '
-                                  f'{_shown(args)}; only the allowed globals are called')
+            raise CheckpointError(f'REDUCE at byte {pos} calls {shown(fn)} with '
+                                  f'{shown(args)}; only the allowed globals are called')
           # A call may copy its arguments (OrderedDict([(k, v), ...]) does): charged so.
           push(fn(*args), _VALUE_COST + sum(4 * _SLOT_COST * len(a) for a in args
                                             if type(a) in (tuple, list, dict, _StateDict)))
@@ -653,8 +653,8 @@ class _Unpickler:
           state = pop()
           if not (type(top()) is _StateDict and type(state) in (dict, _StateDict)
                   and len(state) <= 1 and set(state) <= {'_metadata'}):
-            raise CheckpointError(f'BUILD at byte {pos} sets the state of {_shown(top())} '
-                                  f'to {_shown(state)}; only an OrderedDict\'s _metadata is '
+            raise CheckpointError(f'BUILD at byte {pos} sets the state of {shown(top())} '
+                                  f'to {shown(state)}; only an OrderedDict\'s _metadata is '
                                   'accepted (and dropped)')
         elif name == 'BINPERSID':
           push(self.archive.storage(pop()))
@@ -665,7 +665,7 @@ class _Unpickler:
     except CheckpointError:
       raise
     except Exception as e:  # a truncated or malformed stream, a stack underflow
-      raise CheckpointError(f'corrupt pickle ({type(e).__name__}: {_shown(str(e))})') from e
+      raise CheckpointError(f'corrupt pickle ({type(e).__name__}: {shown(str(e))})') from e
 
 
 def _state_dict_of(obj) -> dict:
@@ -700,9 +700,9 @@ def _read_torch(zf: zipfile.ZipFile, limit: int) -> dict[str, np.ndarray]:
   entries = _state_dict_of(obj)
   for key, value in entries.items():
     if type(key) is not str:
-      raise CheckpointError(f'state dict key {_shown(key)} is not a string')
+      raise CheckpointError(f'state dict key {shown(key)} is not a string')
     if type(value) is not _Tensor:
-      raise CheckpointError(f'state dict entry {_shown(key)} is not a tensor ({_shown(value)})')
+      raise CheckpointError(f'state dict entry {shown(key)} is not a tensor ({shown(value)})')
   tensors = _unprefixed(entries)
   del obj, entries
   views: dict[str, list] = {}   # storage key -> the names of the tensors it holds
@@ -889,7 +889,7 @@ def to_torch_layout(value: np.ndarray, torch_shape: tuple[int, ...]) -> np.ndarr
 
 def _listing(items, limit=12) -> str:
   more = f' ... and {len(items) - limit} more' if len(items) > limit else ''
-  return '; '.join(_shown(i, 400) for i in items[:limit]) + more
+  return '; '.join(shown(i, 400) for i in items[:limit]) + more
 
 
 def _all_finite(value: np.ndarray) -> bool:
@@ -968,7 +968,7 @@ def _check_variable_keys(keys, source: str) -> None:
     raise CheckpointError(f'{source}: {len(keys):,} variables; at most {MAX_NPZ_MEMBERS - 1:,}')
   for key in sorted(keys):
     if len(key) > _MAX_DIRECTORY_FIELD - len('.npy'):
-      raise CheckpointError(f'{source}: {_shown(key)} is longer than '
+      raise CheckpointError(f'{source}: {shown(key)} is longer than '
                             f'{_MAX_DIRECTORY_FIELD - len(".npy")} characters')
     parts = key.split('/')
     if (len(parts) < 2 or len(parts) > _MAX_NDIM or parts[0] not in COLLECTIONS
@@ -1040,7 +1040,7 @@ def _npy_header(f, name: str):
   descr, fortran, sides = match.groups()
   shape = tuple(int(n) for n in sides.replace(' ', '').split(',') if n)
   if len(shape) > _MAX_NDIM or not all(_is_index(n) for n in shape):
-    raise CheckpointError(f'member {name!r}: shape {_shown(shape)} is not a tuple of at most '
+    raise CheckpointError(f'member {name!r}: shape {shown(shape)} is not a tuple of at most '
                           f'{_MAX_NDIM} non-negative 63-bit ints')
   try:
     dtype = np.dtype(descr)
@@ -1198,7 +1198,7 @@ def merge_variables(loaded: Mapping, template: Mapping[str, Any], dont_load=(),
       traverse_util.flatten_dict(dict(loaded)))
   want = traverse_util.flatten_dict(dict(template))
   path = lambda k: '/'.join(k)
-  name = lambda k: _shown((names and names(k)) or path(k))
+  name = lambda k: shown((names and names(k)) or path(k))
   skip = lambda k: any(p.fullmatch(path(k)) for p in patterns)
   unused = [p.pattern for p in patterns if not any(p.fullmatch(path(k)) for k in {*have, *want})]
   missing = [name(k) for k in want if k not in have and not skip(k)]

@@ -79,10 +79,27 @@ def check_output(flag: str, path: str, inputs=()) -> pathlib.Path:
     raise UsageError(f'{flag} {path}: the directory {parent} does not exist')
   if not os.access(parent, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
     raise UsageError(f'{flag} {path}: not writable')
-  for other in inputs:
-    if other and out.exists() and pathlib.Path(other).exists() and out.samefile(other):
-      raise UsageError(f'{flag} {path}: is an input file; give another name')
+  if any(other and same_file(out, other) for other in inputs):
+    raise UsageError(f'{flag} {path}: is an input file; give another name')
   return out
+
+
+def _file_id(path):
+  """(device, inode) of an existing file (links resolved), else None."""
+  try:
+    st = os.stat(path)
+  except (OSError, ValueError):
+    return None
+  return st.st_dev, st.st_ino
+
+
+def same_file(a, b) -> bool:
+  """Whether paths `a` and `b` name one file: the same (device, inode) when both exist
+  (hard links, symlinks), else the same path with links resolved (outputs not yet written)."""
+  ids = _file_id(a), _file_id(b)
+  if None not in ids:
+    return ids[0] == ids[1]
+  return os.path.realpath(a) == os.path.realpath(b)
 
 
 # pyproject.toml's [train] extra (import names): the training stack, which inference never imports.
@@ -150,8 +167,9 @@ def read_pairs(path: str) -> list[tuple[str, str]]:
                          f'{MAX_PAIRS_PATH_CHARS:,} characters (split the file)')
       for image in pair:
         if not pathlib.Path(image).is_file():
-          shown = image if image.isprintable() and len(image) < 300 else repr(image)[:300]
-          raise UsageError(f'--pairs {path}, line {n}: {shown} does not exist or is not a file')
+          from xoftr_jax import checkpoint  # pylint: disable=import-outside-toplevel
+          raise UsageError(f'--pairs {path}, line {n}: {checkpoint.shown(image, 300)} does not '
+                           'exist or is not a file')
       if len(pairs) == MAX_PAIRS:
         raise UsageError(f'--pairs {path}, line {n}: more than {MAX_PAIRS:,} pairs (split the '
                          'file)')
@@ -159,15 +177,6 @@ def read_pairs(path: str) -> list[tuple[str, str]]:
   if not pairs:
     raise UsageError(f'--pairs {path}: no pairs in the file')
   return pairs
-
-
-def _file_id(path):
-  """(device, inode) of an existing file (links resolved), else None."""
-  try:
-    st = os.stat(path)
-  except (OSError, ValueError):
-    return None
-  return st.st_dev, st.st_ino
 
 
 def _check_pairs_mode(args) -> None:
@@ -224,8 +233,7 @@ def _check_paths(args) -> None:
     check_output('--plot', args.plot, inputs)
     if not cv2.haveImageWriter(args.plot):
       raise UsageError(f'--plot {args.plot}: not a picture format OpenCV writes (use .png or .jpg)')
-  if (args.output is not None and args.plot is not None
-      and os.path.realpath(args.output) == os.path.realpath(args.plot)):   # links resolved
+  if args.output is not None and args.plot is not None and same_file(args.output, args.plot):
     raise UsageError('--output and --plot name the same file')
 
 
