@@ -135,6 +135,20 @@ def test_merge_is_strict_but_for_dont_load():
     checkpoint.merge_variables(nan, init)
 
 
+def test_the_variables_a_file_is_cast_to_are_bounded_by_max_bytes(tmp_path):
+  """int8 values are cast to the model's float32: a 72-KB file for the official model
+  peaked at 3.3x a 16-MiB max_bytes, and one whose stored config describes 681 M
+  parameters ran out of memory. The template's bytes are checked before any cast."""
+  path = tmp_path / 'int8.npz'
+  checkpoint.save(path, {'params': {'w': np.zeros((1024, 1024), np.int8)}})
+  template = {'params': {'w': jax.ShapeDtypeStruct((1024, 1024), np.float32)}}
+  got = checkpoint.read_weights(path, template, max_bytes=5 << 20)
+  assert got['params']['w'].dtype == np.float32
+  with pytest.raises(checkpoint.CheckpointError, match=r'int8.npz: the model of this '
+                     r'configuration has 4,194,304 bytes of variables, over the 3,145,728'):
+    checkpoint.read_weights(path, template, max_bytes=3 << 20)   # the file itself is 1 MiB
+
+
 def test_official_mim_checkpoint_into_the_matcher_needs_dont_load(fixtures_dir, small):
   """Fine-tuning from the official XoFTR_Pretrain .ckpt: strict, naming PyTorch keys, until
   the MIM-only and matching-only variables are listed (configs/training_common.py)."""

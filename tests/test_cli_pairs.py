@@ -71,6 +71,7 @@ def test_pairs_write_one_npz_per_pair_with_inliers(tmp_path, images, fixtures_di
     (['--pairs', 'long.txt', '--output-dir', 'o'], r'long.txt, line 1: longer than 16,384 bytes'),
     (['--pairs', 'bom.txt', '--output-dir', 'o'], r'line 1: \S*img/nope.png does not exist'),   # not \ufeffimg
     (['--pairs', 'many.txt', '--output-dir', 'o'], r'line 100001: more than 100,000 pairs'),
+    (['--pairs', 'blank.txt', '--output-dir', 'o'], r'blank.txt: more than 1,000,000 lines'),
     (['--pairs', 'pairs.txt', '--output-dir', 'img'], r'00000_im0_im1.npz would replace an input'),
     (['--pairs', 'pairs.txt', '--output-dir', 'pairs.txt'], 'is not a directory'),
     (['--pairs', 'pairs.txt', '--output-dir', 'o', '--ransac', 'affine'], 'invalid choice'),
@@ -88,6 +89,7 @@ def test_pairs_usage_errors_are_one_line(tmp_path, images, monkeypatch, capsys, 
   (tmp_path / 'long.txt').write_text('ab ' * 20_000)   # one line of 20,000 fields
   (tmp_path / 'bom.txt').write_bytes(b'\xef\xbb\xbfimg/im0.png img/nope.png\r\n')   # Notepad's UTF-8
   (tmp_path / 'many.txt').write_text('img/im0.png img/im1.png\n' * 100_001)
+  (tmp_path / 'blank.txt').write_text('\n' * 1_000_001)   # 64 MiB of these took 90 s
   (tmp_path / 'img' / '00000_im0_im1.npz').symlink_to(tmp_path / 'img' / 'im0.png')
   for name in ('a.png', 'b.png'):
     cv2.imwrite(name, textured(48, 64, 0))
@@ -97,6 +99,20 @@ def test_pairs_usage_errors_are_one_line(tmp_path, images, monkeypatch, capsys, 
   assert __import__('re').search(match, err), err
   assert not (tmp_path / 'o').exists()   # nothing made before the pairs were read
   assert (tmp_path / 'img' / 'im0.png').stat().st_size > 100   # the input is intact
+
+
+def test_pair_output_names_fit_a_file_name(tmp_path):
+  """Two images with 200-character names made a 411-character name that failed only at
+  the first write, after the model had run; the stems are cut, the index keeps it unique."""
+  for pair in (('v' * 200 + '.png', 't' * 200 + '.png'), ('é' * 300 + '.jpg', 'x.jpg')):
+    name = cli.pair_output_name(7, 12, pair)
+    assert len(name.encode()) <= cli.MAX_NAME_BYTES and name.startswith('00007_')
+    assert name.endswith('.npz') and (name[6:9] in ('vvv', 'ééé'))
+  assert cli.pair_output_name(0, 1, ('a/im0.png', 'b/im1.png')) == '00000_im0_im1.npz'
+  from xoftr_jax import checkpoint  # pylint: disable=import-outside-toplevel
+  longest = tmp_path / cli.pair_output_name(7, 12, ('v' * 200, 't' * 200))
+  checkpoint.write_npz(longest, {'x': np.zeros(2)})   # its temporary name fits too
+  assert [p.name for p in tmp_path.iterdir()] == [longest.name]
 
 
 def test_help_shows_the_stored_defaults_and_version(capsys):

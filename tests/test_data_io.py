@@ -244,7 +244,7 @@ def test_image_headers_that_lie_are_read_as_decoders_read_them(tmp_path):
   tag = lambda t, v: struct.pack('<HHII', t, 3, 1, v)
   (tmp_path / 'dup.tif').write_bytes(b'II*\x00' + struct.pack('<IH', 8, 3) + tag(256, 16384)
                                      + tag(257, 16384) + tag(256, 1) + bytes(4))
-  with pytest.raises(ValueError, match='dup.tif.: broken or refused header'):
+  with pytest.raises(ValueError, match='dup.tif.: refused header .TIFF tag 256 given twice'):
     io.check_image_file(tmp_path / 'dup.tif')
   (tmp_path / 'c.pgm').write_bytes(b'P5\n#\x85 1 1\n16384 16384\n255\n')
   with pytest.raises(ValueError, match='is 16384 x 16384 pixels'):
@@ -257,21 +257,43 @@ def test_tiff_tiles_and_jpeg_scans_are_bounded(tmp_path):
   tag = lambda t, v: struct.pack('<HHII', t, 3, 1, v)
   (tmp_path / 'tile.tif').write_bytes(b'II*\x00' + struct.pack('<IH', 8, 4) + tag(256, 1)
                                       + tag(257, 1) + tag(322, 16384) + tag(323, 16368) + bytes(4))
-  with pytest.raises(ValueError, match='tile.tif.: broken or refused header'):
+  with pytest.raises(ValueError, match='tile.tif.: refused header .a TIFF tile larger'):
     io.check_image_file(tmp_path / 'tile.tif')
   (tmp_path / 'tile4.tif').write_bytes(b'II*\x00' + struct.pack('<IH', 8, 4) + tag(256, 4096)
                                        + tag(257, 4096) + tag(322, 8192) + tag(323, 8192) + bytes(4))
-  with pytest.raises(ValueError, match='tile4.tif.: broken or refused header'):   # 4x the image
+  with pytest.raises(ValueError, match='tile4.tif.: refused header .a TIFF tile'):   # 4x the image
     io.check_image_file(tmp_path / 'tile4.tif')
   data = cv2.imencode('.jpg', np.zeros((16, 16), np.uint8))[1].tobytes()
   sos = data.index(b'\xff\xda')
   end = data.index(b'\xff\xd9', sos)
   (tmp_path / 'scans.jpg').write_bytes(data[:sos] + data[sos:end] * 300 + b'\xff\xd9')
-  with pytest.raises(ValueError, match='scans.jpg.: broken or refused header'):
+  with pytest.raises(ValueError, match='scans.jpg.: refused header .more than 256 JPEG scans'):
     io.check_image_file(tmp_path / 'scans.jpg')
   progressive = cv2.imencode('.jpg', np.zeros((64, 48, 3), np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
   (tmp_path / 'p.jpg').write_bytes(progressive[1].tobytes())
   assert io.check_image_file(tmp_path / 'p.jpg') == (48, 64)
+
+
+def test_jpeg_bytes_between_segments_and_png_compressed_chunks_are_refused(tmp_path):
+  """libjpeg skips an FF 00 between segments and reads on, so a 169-byte file whose walk
+  saw an 8 x 8 frame decoded to 16384 x 16384 (the frame hidden behind `FF 00 LL LL`);
+  libpng inflates every zTXt chunk (1000 in a 64 x 64 PNG: 46 s)."""
+  data = cv2.imencode('.jpg', np.zeros((8, 8), np.uint8))[1].tobytes()
+  (tmp_path / 'ff00.jpg').write_bytes(data[:2] + b'\xff\x00\x00\x04' + data[2:])
+  with pytest.raises(ValueError, match=r"ff00.jpg': refused header \(bytes between JPEG"):
+    io.check_image_file(tmp_path / 'ff00.jpg')
+  png = cv2.imencode('.png', np.zeros((8, 8), np.uint8))[1].tobytes()
+  ztxt = b'k\x00\x00' + zlib.compress(b'\x00' * 4096)
+  chunk = (struct.pack('>I', len(ztxt)) + b'zTXt' + ztxt
+           + struct.pack('>I', zlib.crc32(b'zTXt' + ztxt)))
+  body = png.index(b'IDAT') - 4
+  (tmp_path / 'few.png').write_bytes(png[:body] + chunk * io.MAX_PNG_COMPRESSED_CHUNKS + png[body:])
+  assert io.check_image_file(tmp_path / 'few.png') == (8, 8)
+  assert io.read_image(tmp_path / 'few.png').shape == (8, 8)
+  (tmp_path / 'many.png').write_bytes(png[:body] + chunk * (io.MAX_PNG_COMPRESSED_CHUNKS + 1)
+                                      + png[body:])
+  with pytest.raises(ValueError, match=r"many.png': refused header \(more than 16 compressed"):
+    io.check_image_file(tmp_path / 'many.png')
 
 
 def test_jpeg_scan_data_is_searched_not_stepped(tmp_path):

@@ -890,6 +890,8 @@ def test_cli_refuses_hostile_weights_in_one_line(tmp_path, images, capsys):
     (['--output', ''], '--output: empty path'),
     (['--plot', ''], '--plot: empty path'),
     (['--config', '{tmp}/cfg.py', '--output', '{tmp}/cfg.py'], 'is an input file'),   # the config too
+    (['--config', 'xoftr_small', '--output', '{configs}/xoftr_small.py'], 'is an input file'),
+    (['--output', '{shipped}'], 'is an input file'),   # the weights read without --weights
     (['--output', '{tmp}/m.png', '--plot', '{tmp}/link.png'], 'name the same file'),  # through a link
     (['--plot', '{tmp}/m.xyz'], 'not a picture format'),
     (['--weights', '{tmp}'], '--weights'),
@@ -900,7 +902,9 @@ def test_cli_bad_flags_and_outputs_before_any_work(tmp_path, images, capsys, mon
   from xoftr_jax import api  # pylint: disable=import-outside-toplevel
   monkeypatch.setattr(api.Matcher, 'from_checkpoint',
                       classmethod(lambda *a, **k: pytest.fail('weights loaded before the check')))
-  flags = [f.format(tmp=tmp_path, image=images[0]) for f in flags]
+  from xoftr_jax import config_utils, pretrained  # pylint: disable=import-outside-toplevel
+  flags = [f.format(tmp=tmp_path, image=images[0], shipped=pretrained.location(),
+                    configs=config_utils.config_file('xoftr_small').parent) for f in flags]
   (tmp_path / 'cfg.py').write_text('# a config file: an input\n')
   (tmp_path / 'link.png').symlink_to(tmp_path / 'm.png')   # dangling: m.png is not written yet
   assert cli.main(['match', *images, *flags]) == 2

@@ -1004,7 +1004,8 @@ def write_npz(path, arrays) -> None:
   """`arrays` ({name: array}) as an .npz at exactly `path`: written whole beside it, then
   renamed into place, with the permissions a plain open() gives (mkstemp's are 0600)."""
   path = pathlib.Path(path)
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
+  # The temporary name starts like the file's, cut so that it fits wherever the name does.
+  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name[:40]}.', suffix='.tmp')
   try:
     umask = os.umask(0)
     os.umask(umask)
@@ -1267,9 +1268,18 @@ class WeightsFile:
   variables: dict | None          # a project `.npz` or a train.py run: Flax variables as stored
   state_dict: dict | None         # an official checkpoint: the PyTorch state dict
 
-  def for_model(self, template: Mapping[str, Any], dont_load=()) -> dict:
+  def for_model(self, template: Mapping[str, Any], dont_load=(),
+                max_bytes: int | None = None) -> dict:
     """Variables for `template` (`merge_variables`: strict but for `dont_load`), with
-    missing/unexpected/mismatched keys listed on error."""
+    missing/unexpected/mismatched keys listed on error. The template's variables are at
+    most `max_bytes` (default `DEFAULT_MAX_BYTES`), checked before any value is cast to
+    them: a small int8 file with a stored config of a huge model is refused, not cast."""
+    limit = _limit(max_bytes)
+    need = sum(math.prod(leaf.shape) * np.dtype(leaf.dtype).itemsize
+               for leaf in traverse_util.flatten_dict(dict(template)).values())
+    if need > limit:
+      raise CheckpointError(f'{self.path}: the model of this configuration has {need:,} bytes '
+                            f'of variables, over the {limit:,}-byte limit (max_bytes)')
     if self.variables is not None:
       return merge_variables(self.variables, template, dont_load, str(self.path))
     return from_torch_state_dict(self.state_dict, template, str(self.path), dont_load)
@@ -1292,4 +1302,4 @@ def read_weights(path, template: Mapping[str, Any], max_bytes: int | None = None
                  dont_load=()) -> dict:
   """Variables for `template` from an official torch checkpoint, a project `.npz` or a
   train.py run directory (`open_weights`, `WeightsFile.for_model`)."""
-  return open_weights(path, max_bytes).for_model(template, dont_load)
+  return open_weights(path, max_bytes).for_model(template, dont_load, max_bytes)

@@ -129,13 +129,15 @@ MAX_PAIRS = 100_000              # pairs in one --pairs file (~3 s to check)
 MAX_PAIRS_FILE_BYTES = 64 << 20   # its size (split larger lists)
 MAX_PAIRS_LINE_BYTES = 1 << 14    # one line: two paths
 MAX_PAIRS_PATH_CHARS = 1 << 26    # all their paths, joined to the file's directory
+MAX_PAIRS_LINES = 10 * MAX_PAIRS  # blank and comment lines included (~1.3 s to read)
+MAX_NAME_BYTES = 255              # of an output file name (ext4, XFS, APFS, NTFS)
 
 
 def read_pairs(path: str) -> list[tuple[str, str]]:
   """A pairs file: one `IMAGE0 IMAGE1` per line (whitespace between; blank lines and
   `#` comments skipped), UTF-8, relative paths from the file's directory; every image must
-  exist (UsageError naming the line). At most `MAX_PAIRS_FILE_BYTES` and `MAX_PAIRS` pairs,
-  read line by line (memory follows the pairs, not the file)."""
+  exist (UsageError naming the line). At most `MAX_PAIRS_FILE_BYTES`, `MAX_PAIRS_LINES`
+  lines and `MAX_PAIRS` pairs, read line by line (memory follows the pairs, not the file)."""
   file = pathlib.Path(path)
   _check_input('--pairs', path)
   if file.stat().st_size > MAX_PAIRS_FILE_BYTES:
@@ -147,6 +149,8 @@ def read_pairs(path: str) -> list[tuple[str, str]]:
       read += len(raw)
       if read > MAX_PAIRS_FILE_BYTES:   # the file grew while read
         raise UsageError(f'--pairs {path}: over {MAX_PAIRS_FILE_BYTES:,} bytes')
+      if n > MAX_PAIRS_LINES:   # 64 MiB of blank lines took 90 s
+        raise UsageError(f'--pairs {path}: more than {MAX_PAIRS_LINES:,} lines (split the file)')
       if len(raw) > MAX_PAIRS_LINE_BYTES:   # before .split() makes a string of each field
         raise UsageError(f'--pairs {path}, line {n}: longer than {MAX_PAIRS_LINE_BYTES:,} bytes')
       try:   # a byte-order mark (Notepad's UTF-8) is dropped
@@ -200,8 +204,8 @@ def _check_pairs_mode(args) -> None:
     raise UsageError(f'--output-dir {out}: the directory {out.parent} does not exist')
   args.pair_list = read_pairs(args.pairs)   # before the directory is made: nothing left on error
   if out.is_dir():   # no output file may replace an input (a weights file named like one)
-    inputs = {p for pair in args.pair_list for p in pair} | {args.pairs, args.weights, args.config}
-    ids = {_file_id(p) for p in inputs if p} - {None}
+    inputs = {p for pair in args.pair_list for p in pair} | {args.pairs, *_read_files(args)}
+    ids = {_file_id(p) for p in inputs} - {None}
     for i, pair in enumerate(args.pair_list):
       target = out / pair_output_name(i, len(args.pair_list), pair)
       if _file_id(target) in ids:
@@ -209,6 +213,16 @@ def _check_pairs_mode(args) -> None:
   out.mkdir(exist_ok=True)
   if not os.access(out, os.W_OK | os.X_OK):
     raise UsageError(f'--output-dir {out}: not writable')
+
+
+def _read_files(args) -> list:
+  """The weights and config files a command reads: `--weights` or the shipped file, and the
+  file of `--config` (a path, or a name in configs/), which no output may replace."""
+  from xoftr_jax import pretrained  # pylint: disable=import-outside-toplevel  (no JAX)
+  files = [args.weights or pretrained.location()]
+  if args.config:
+    files.append(config_utils.config_file(args.config))
+  return [f for f in files if f]
 
 
 def _check_paths(args) -> None:
@@ -225,7 +239,7 @@ def _check_paths(args) -> None:
     _check_input(flag, path)
   if args.config and args.config.endswith('.py'):
     _check_input('--config', args.config)
-  inputs = [p for p in images + [args.weights, args.config] if p]   # a --config file is one too
+  inputs = [p for p in images if p] + _read_files(args)
   if args.output is not None:
     check_output('--output', args.output, inputs)
   if args.plot is not None:
@@ -283,9 +297,13 @@ def _report(args, result, seconds: float, image0, image1, text=None) -> None:
 
 
 def pair_output_name(i: int, count: int, pair) -> str:
-  """`NNNNN_STEM0_STEM1.npz`: pair `i` of `count` in a pairs file."""
-  width = max(5, len(str(count - 1)))
-  return f'{i:0{width}d}_' + '_'.join(pathlib.Path(p).stem for p in pair) + '.npz'
+  """`NNNNN_STEM0_STEM1.npz`: pair `i` of `count` in a pairs file, the stems cut (whole
+  characters) so that the name fits `MAX_NAME_BYTES` bytes of UTF-8; NNNNN keeps it unique."""
+  prefix = f'{i:0{max(5, len(str(count - 1)))}d}_'
+  budget = (MAX_NAME_BYTES - len(prefix) - len('_.npz')) // 2
+  stems = [pathlib.Path(p).stem.encode('utf-8', 'surrogateescape')[:budget]
+           .decode('utf-8', 'ignore') for p in pair]
+  return prefix + '_'.join(stems) + '.npz'
 
 
 def _match_pairs(args, matcher) -> None:

@@ -46,6 +46,22 @@ _DTYPES = ('float32', 'bfloat16')
 COMPUTE_DTYPES = ('auto', 'float32', 'bfloat16')
 
 
+def config_file(name_or_path: str) -> pathlib.Path | None:
+  """The .py file `load_config(name_or_path)` runs (a name in configs/, a path, either
+  with `:ARG`), found without running it; None if there is none."""
+  name = name_or_path
+  if not pathlib.Path(name).is_file():
+    head, sep, _ = name.rpartition(':')
+    name = head if sep else name
+  if name.endswith('.py'):
+    return pathlib.Path(name) if pathlib.Path(name).is_file() else None
+  try:
+    spec = importlib.util.find_spec(f'xoftr_jax.configs.{name}')
+  except (ImportError, ValueError):
+    return None
+  return pathlib.Path(spec.origin) if spec and spec.origin else None
+
+
 def load_config(name_or_path: str = 'xoftr_default') -> ml_collections.ConfigDict:
   """`get_config()` of `configs/<name>.py` (e.g. 'xoftr_small') or of a config file path;
   `NAME:ARG` / `PATH:ARG` calls `get_config(ARG)` (a variant, as absl's config flags do).

@@ -22,17 +22,26 @@ IMAGE_FORMATS = 'PNG, JPEG, TIFF, BMP, WebP, PNM/PFM'
 _HEAD_BYTES = 1 << 16
 
 
+class _Refused(Exception):
+  """A header a decoder would read otherwise than the walk, or that costs more than its size."""
+
+
 _SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # start-of-frame markers
 _FF_RUN = re.compile(rb'\xff+')
 _NEXT_MARKER = re.compile(rb'\xff(?![\x00\xd0-\xd7\xff])')
 MAX_JPEG_SCANS = 256          # a progressive JPEG has ~10; each costs a pass over the image
 MAX_IMAGE_FILE_BYTES = 1 << 30
+# libpng inflates every zTXt / iTXt / iCCP chunk (up to ~8 MB each, from ~8 KB): 1000 of them
+# in a 64 x 64 PNG took 46 s. A real PNG has one profile and a few text chunks.
+_PNG_COMPRESSED = frozenset((b'zTXt', b'iTXt', b'iCCP'))
+MAX_PNG_COMPRESSED_CHUNKS = 16
 
 
 def _jpeg_scan(data: bytes):
   """((w, h) of the frame or None, whether the end-of-image marker is reached), walking the
   marker segments by their lengths and the entropy-coded data after each scan to its next
-  marker, as a decoder does: an FF D9 inside a comment or thumbnail does not count."""
+  marker, as a decoder does: an FF D9 inside a comment or thumbnail does not count. Bytes
+  between segments (which libjpeg skips, to read what the walk would not) are refused."""
   pos, wh, scans = 2, None, 0
   for _ in range(1 << 16):
     pos = _FF_RUN.match(data, pos).end() - 1 if data[pos:pos + 2] == b'\xff\xff' else pos  # fill
@@ -41,6 +50,8 @@ def _jpeg_scan(data: bytes):
     kind = data[pos + 1]
     if kind == 0xD9:
       return wh, True
+    if kind == 0x00:   # libjpeg skips an FF 00 here and reads on: it would see other segments
+      raise _Refused('bytes between JPEG segments (FF 00)')
     if kind in (0x01, 0xD8) or 0xD0 <= kind <= 0xD7:
       pos += 2
       continue
@@ -49,14 +60,14 @@ def _jpeg_scan(data: bytes):
       return wh, False
     if kind in _SOF:
       if wh is not None:                                    # libjpeg refuses a second frame
-        return None, False
+        raise _Refused('a second JPEG frame')
       wh = (int.from_bytes(data[pos + 7:pos + 9], 'big'),
             int.from_bytes(data[pos + 5:pos + 7], 'big'))
     pos += 2 + length
     if kind == 0xDA:                                        # a scan: find the next marker
       scans += 1
       if scans > MAX_JPEG_SCANS:                            # each one a pass over every block
-        return None, False
+        raise _Refused(f'more than {MAX_JPEG_SCANS} JPEG scans')
       marker = _NEXT_MARKER.search(data, pos)   # not a stuffed FF 00, a restart or a fill
       if marker is None:
         return wh, False
@@ -65,23 +76,28 @@ def _jpeg_scan(data: bytes):
 
 
 def _png_ends(f, size: int) -> bool:
-  """Whether the chunks of a PNG, walked by their lengths, reach IEND within the file."""
-  pos = 8
+  """Whether the chunks of a PNG, walked by their lengths, reach IEND within the file;
+  refused with more than `MAX_PNG_COMPRESSED_CHUNKS` compressed text or profile chunks."""
+  pos, compressed = 8, 0
   for _ in range(1 << 20):
     f.seek(pos)
     head = f.read(8)
     if len(head) < 8:
       return False
     pos += 12 + int.from_bytes(head[:4], 'big')
+    compressed += head[4:8] in _PNG_COMPRESSED
+    if compressed > MAX_PNG_COMPRESSED_CHUNKS:
+      raise _Refused(f'more than {MAX_PNG_COMPRESSED_CHUNKS} compressed PNG chunks (zTXt, '
+                     'iTXt, iCCP)')
     if head[4:8] == b'IEND':
       return pos <= size
   return False
 
 
 def _tiff_size(f, head: bytes):
-  """(w, h) of the first image of a TIFF; None if a size tag is missing or given twice
-  (libtiff keeps the first, a reader of the last would be fooled), more than 4 samples a
-  pixel, or a tile far larger than the image (libtiff decodes whole tiles)."""
+  """(w, h) of the first image of a TIFF, None if a size tag is missing; refused if one is
+  given twice (libtiff keeps the first, a reader of the last would be fooled), with more
+  than 4 samples a pixel, or a tile far larger than the image (libtiff decodes whole tiles)."""
   order = 'little' if head[:2] == b'II' else 'big'
   f.seek(int.from_bytes(head[4:8], order))
   count = int.from_bytes(f.read(2), order)
@@ -93,14 +109,16 @@ def _tiff_size(f, head: bytes):
     tag, kind = int.from_bytes(entry[:2], order), int.from_bytes(entry[2:4], order)
     if tag in (256, 257, 277, 322, 323):   # width, length, samples per pixel, tile width, length
       if tag in found or kind not in (3, 4):
-        return None
+        raise _Refused(f'TIFF tag {tag} given twice or not an integer')
       found[tag] = int.from_bytes(entry[8:10] if kind == 3 else entry[8:12], order)
-  if 256 not in found or 257 not in found or found.get(277, 1) > 4:
+  if found.get(277, 1) > 4:
+    raise _Refused('more than 4 TIFF samples a pixel')
+  if 256 not in found or 257 not in found:
     return None
   w, h = found[256], found[257]
   tile = found.get(322, 0) * found.get(323, 0)   # libtiff fills a whole tile, whatever the image
   if (322 in found) != (323 in found) or tile > max(w * h, 1 << 20):
-    return None
+    raise _Refused('a TIFF tile larger than the image')
   return w, h
 
 
@@ -120,45 +138,51 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
   """The (width, height) an image file's header declares, read before any decoding;
   ValueError naming the file if the header is not one of `IMAGE_FORMATS`, declares more
   than `MAX_IMAGE_PIXELS` pixels, or a PNG / JPEG is cut short (its chunks / marker
-  segments and scans, walked as a decoder does, end before IEND / the end-of-image marker)."""
+  segments and scans, walked as a decoder does, end before IEND / the end-of-image marker),
+  or the walk finds what a decoder would read otherwise or pay for beyond the file's size
+  (`_Refused`: bytes between JPEG segments, a second frame, too many scans or compressed PNG
+  chunks, TIFF size tags twice, huge tiles, more than 4 samples a pixel)."""
   name = os.fspath(path)
   if not os.path.isfile(name):
     raise FileNotFoundError(f'cannot read image {name!r} (missing or not a file)')
   size = os.path.getsize(name)
   if size > MAX_IMAGE_FILE_BYTES:
     raise ValueError(f'image {name!r}: {size:,} bytes, over the limit of {MAX_IMAGE_FILE_BYTES:,}')
-  with open(name, 'rb') as f:
-    head = f.read(_HEAD_BYTES)
-    wh, ended = None, True
-    if head.startswith(b'\x89PNG\r\n\x1a\n') and head[12:16] == b'IHDR':
-      wh = int.from_bytes(head[16:20], 'big'), int.from_bytes(head[20:24], 'big')
-      ended = _png_ends(f, size)
-    elif head.startswith(b'\xff\xd8'):
-      f.seek(0)
-      wh, ended = _jpeg_scan(f.read())   # the whole file: the decoder reads it all too
-    elif head[:4] in (b'II*\x00', b'MM\x00*'):
-      wh = _tiff_size(f, head)
-    elif head[:2] == b'BM' and len(head) >= 26:
-      header = int.from_bytes(head[14:18], 'little')
-      wh = ((int.from_bytes(head[18:20], 'little'), int.from_bytes(head[20:22], 'little'))
-            if header == 12 else (abs(int.from_bytes(head[18:22], 'little', signed=True)),
-                                  abs(int.from_bytes(head[22:26], 'little', signed=True))))
-    elif head[:4] == b'RIFF' and head[8:12] == b'WEBP':
-      chunk, b = head[12:16], head
-      if chunk == b'VP8X':
-        wh = 1 + int.from_bytes(b[24:27], 'little'), 1 + int.from_bytes(b[27:30], 'little')
-      elif chunk == b'VP8L' and len(b) >= 25:
-        wh = 1 + (b[21] | (b[22] & 0x3F) << 8), 1 + (b[22] >> 6 | b[23] << 2 | (b[24] & 0x0F) << 10)
-      elif chunk == b'VP8 ' and len(b) >= 30:
-        wh = int.from_bytes(b[26:28], 'little') & 0x3FFF, int.from_bytes(b[28:30], 'little') & 0x3FFF
-    elif head[:1] == b'P' and head[1:2] in b'123456fF' and len(head) > 2:
-      wh = _pnm_size(head)
-    else:
-      raise ValueError(f'image {name!r}: not a format this reader takes ({IMAGE_FORMATS})')
+  try:
+    with open(name, 'rb') as f:
+      head = f.read(_HEAD_BYTES)
+      wh, ended = None, True
+      if head.startswith(b'\x89PNG\r\n\x1a\n') and head[12:16] == b'IHDR':
+        wh = int.from_bytes(head[16:20], 'big'), int.from_bytes(head[20:24], 'big')
+        ended = _png_ends(f, size)
+      elif head.startswith(b'\xff\xd8'):
+        f.seek(0)
+        wh, ended = _jpeg_scan(f.read())   # the whole file: the decoder reads it all too
+      elif head[:4] in (b'II*\x00', b'MM\x00*'):
+        wh = _tiff_size(f, head)
+      elif head[:2] == b'BM' and len(head) >= 26:
+        header = int.from_bytes(head[14:18], 'little')
+        wh = ((int.from_bytes(head[18:20], 'little'), int.from_bytes(head[20:22], 'little'))
+              if header == 12 else (abs(int.from_bytes(head[18:22], 'little', signed=True)),
+                                    abs(int.from_bytes(head[22:26], 'little', signed=True))))
+      elif head[:4] == b'RIFF' and head[8:12] == b'WEBP':
+        chunk, b = head[12:16], head
+        le = lambda i, j: int.from_bytes(b[i:j], 'little')
+        if chunk == b'VP8X':
+          wh = 1 + le(24, 27), 1 + le(27, 30)
+        elif chunk == b'VP8L' and len(b) >= 25:
+          wh = 1 + (b[21] | (b[22] & 0x3F) << 8), 1 + (b[22] >> 6 | b[23] << 2 | (b[24] & 0x0F) << 10)
+        elif chunk == b'VP8 ' and len(b) >= 30:
+          wh = le(26, 28) & 0x3FFF, le(28, 30) & 0x3FFF
+      elif head[:1] == b'P' and head[1:2] in b'123456fF' and len(head) > 2:
+        wh = _pnm_size(head)
+      else:
+        raise ValueError(f'image {name!r}: not a format this reader takes ({IMAGE_FORMATS})')
+  except _Refused as e:
+    raise ValueError(f'image {name!r}: refused header ({e})') from None
   if wh is None or min(wh) < 1:
-    raise ValueError(f'image {name!r}: broken or refused header (no image size, a size given '
-                     f'twice, a second JPEG frame or more than {MAX_JPEG_SCANS} scans, a TIFF tile '
-                     'larger than the image or more than 4 samples a pixel)')
+    raise ValueError(f'image {name!r}: broken header (no image size, or a PNM comment that '
+                     'could end at a CR)')
   if wh[0] * wh[1] > MAX_IMAGE_PIXELS:
     raise ValueError(f'image {name!r} is {wh[0]} x {wh[1]} pixels, over the limit of '
                      f'{MAX_IMAGE_PIXELS:,} (resize it first)')
