@@ -147,6 +147,11 @@ def test_the_variables_a_file_is_cast_to_are_bounded_by_max_bytes(tmp_path):
   with pytest.raises(checkpoint.CheckpointError, match=r'int8.npz: the model of this '
                      r'configuration has 4,194,304 bytes of variables, over the 3,145,728'):
     checkpoint.read_weights(path, template, max_bytes=3 << 20)   # the file itself is 1 MiB
+  with pytest.raises(checkpoint.CheckpointError, match='over the 3,145,728'):
+    checkpoint.open_weights(path, max_bytes=3 << 20).for_model(template)   # the limit read with
+  kept = {'params': {**template['params'], 'head': np.zeros((1024, 1024), np.float32)}}
+  got = checkpoint.read_weights(path, kept, max_bytes=5 << 20, dont_load=('params/head',))
+  assert got['params']['head'] is kept['params']['head']   # kept leaves are not made: not counted
 
 
 def test_official_mim_checkpoint_into_the_matcher_needs_dont_load(fixtures_dir, small):

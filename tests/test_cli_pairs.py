@@ -1,5 +1,6 @@
 """The command line: --pairs / --output-dir, --ransac, help defaults, --version, lazy imports."""
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -74,6 +75,8 @@ def test_pairs_write_one_npz_per_pair_with_inliers(tmp_path, images, fixtures_di
     (['--pairs', 'blank.txt', '--output-dir', 'o'], r'blank.txt: more than 1,000,000 lines'),
     (['--pairs', 'pairs.txt', '--output-dir', 'img'], r'00000_im0_im1.npz would replace an input'),
     (['--pairs', 'pairs.txt', '--output-dir', 'pairs.txt'], 'is not a directory'),
+    (['--pairs', 'pairs.txt', '--output-dir', '{package}/out'], 'is in the installed xoftr-jax'),
+    (['--pairs', 'pairs.txt', '--output-dir', '{deep}'], 'too deep: a file in it could have'),
     (['--pairs', 'pairs.txt', '--output-dir', 'o', '--ransac', 'affine'], 'invalid choice'),
     (['a.png', 'b.png', '--ransac-threshold', '-1'], 'must be a positive number'),
 ])
@@ -93,11 +96,15 @@ def test_pairs_usage_errors_are_one_line(tmp_path, images, monkeypatch, capsys, 
   (tmp_path / 'img' / '00000_im0_im1.npz').symlink_to(tmp_path / 'img' / 'im0.png')
   for name in ('a.png', 'b.png'):
     cv2.imwrite(name, textured(48, 64, 0))
+  deep = tmp_path / '/'.join(['d' * 200] * 19)   # 3,819 bytes below tmp_path
+  deep.mkdir(parents=True)
+  args = [a.format(package=pathlib.Path(cli.__file__).parent, deep=deep) for a in args]
   assert cli.main(['match', *args]) == 2
   err = capsys.readouterr().err.strip()
   assert '\n' not in err and err.startswith('error: ')
   assert __import__('re').search(match, err), err
   assert not (tmp_path / 'o').exists()   # nothing made before the pairs were read
+  assert not (pathlib.Path(cli.__file__).parent / 'out').exists()
   assert (tmp_path / 'img' / 'im0.png').stat().st_size > 100   # the input is intact
 
 

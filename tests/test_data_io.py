@@ -294,6 +294,38 @@ def test_jpeg_bytes_between_segments_and_png_compressed_chunks_are_refused(tmp_p
                                       + png[body:])
   with pytest.raises(ValueError, match=r"many.png': refused header \(more than 16 compressed"):
     io.check_image_file(tmp_path / 'many.png')
+  itxt = b'k\x00\x00\x00\x00\x00' + b'plain text'   # flag 0: libpng inflates nothing
+  chunk = (struct.pack('>I', len(itxt)) + b'iTXt' + itxt
+           + struct.pack('>I', zlib.crc32(b'iTXt' + itxt)))
+  (tmp_path / 'itxt.png').write_bytes(png[:body] + chunk * 40 + png[body:])
+  assert io.check_image_file(tmp_path / 'itxt.png') == (8, 8)
+
+
+def _checked_bytes(data: bytes, tmp_path):
+  (tmp_path / 'ok.jpg').write_bytes(data)
+  shape = cv2.imread(str(tmp_path / 'ok.jpg'), cv2.IMREAD_GRAYSCALE).shape
+  assert io.check_image_file(tmp_path / 'ok.jpg') == shape[::-1]
+  return shape[::-1]
+
+
+def test_jpeg_marker_codes_libjpeg_refuses_are_refused(tmp_path):
+  """In a scan with restarts libjpeg skips a reserved marker (FF 01-BF) and decodes the
+  scans behind it, which the walk had jumped over as a segment (2,000 hidden scans in a
+  20-KB file: 54 s); between segments libjpeg refuses them. Restart markers stay legal."""
+  image = np.random.default_rng(2).integers(0, 256, (64, 64), np.uint8)
+  rst = cv2.imencode('.jpg', image, [cv2.IMWRITE_JPEG_RST_INTERVAL, 1])[1].tobytes()
+  assert b'\xff\xdd' in rst and _checked_bytes(rst, tmp_path) == (64, 64)
+  end = rst.rindex(b'\xff\xd9')
+  for code in (0x01, 0x02, 0x7F, 0xBF, 0xF0):
+    hidden = rst[:end] + bytes([0xFF, code, 0x00, 0x04, 0xAB, 0xCD]) + rst[end:]
+    (tmp_path / 'r.jpg').write_bytes(hidden)
+    with pytest.raises(ValueError, match=f'reserved JPEG marker FF {code:02X}'):
+      io.check_image_file(tmp_path / 'r.jpg')
+  for garbage, why in ((b'\x12\x34', 'bytes between JPEG segments'),
+                       (b'\xff\xfe\x00\x01', 'a JPEG segment of length 1')):
+    (tmp_path / 'g.jpg').write_bytes(rst[:2] + garbage + rst[2:])
+    with pytest.raises(ValueError, match=why):
+      io.check_image_file(tmp_path / 'g.jpg')
 
 
 def test_jpeg_scan_data_is_searched_not_stepped(tmp_path):

@@ -889,9 +889,12 @@ def test_cli_refuses_hostile_weights_in_one_line(tmp_path, images, capsys):
     (['--output', '{image}'], 'is an input file'),
     (['--output', ''], '--output: empty path'),
     (['--plot', ''], '--plot: empty path'),
+    (['--output', '{tmp}/' + 'm' * 256 + '.npz'], 'a name over 255 bytes'),   # before the work
     (['--config', '{tmp}/cfg.py', '--output', '{tmp}/cfg.py'], 'is an input file'),   # the config too
-    (['--config', 'xoftr_small', '--output', '{configs}/xoftr_small.py'], 'is an input file'),
-    (['--output', '{shipped}'], 'is an input file'),   # the weights read without --weights
+    (['--config', 'xoftr_small', '--output', '{configs}/xoftr_small.py'], 'is an input file|is in'),
+    (['--output', '{shipped}'], 'is in the installed xoftr-jax package'),   # the default weights
+    (['--weights', '{image}', '--output', '{shipped}'], 'is in the installed'),   # not read, kept
+    (['--output', '{configs}/xoftr_default.py'], 'is in the installed'),   # every run reads it
     (['--output', '{tmp}/m.png', '--plot', '{tmp}/link.png'], 'name the same file'),  # through a link
     (['--plot', '{tmp}/m.xyz'], 'not a picture format'),
     (['--weights', '{tmp}'], '--weights'),

@@ -352,9 +352,8 @@ class Matcher:
     if config is None:
       config = config_utils.on_defaults(weights.config or {})
     config = config_utils.apply_overrides(config, overrides)
-    variables = weights.for_model(model_lib.variable_shapes(model_lib.build(config)),
-                                  max_bytes=max_bytes)
-    return cls(variables, config, device)
+    return cls(weights.for_model(model_lib.variable_shapes(model_lib.build(config))), config,
+               device)
 
   def prepare(self, image: ImageLike):
     """-> (model input `[1, h, w, 1]`, scale `[1, 2]`, the original gray image)."""

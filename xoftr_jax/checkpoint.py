@@ -935,7 +935,8 @@ def _flax_key(name: str, value: np.ndarray) -> tuple[str, ...]:
 
 
 def from_torch_state_dict(state: Mapping[str, np.ndarray], template: Mapping[str, Any],
-                          source: str = 'checkpoint', dont_load=()) -> dict:
+                          source: str = 'checkpoint', dont_load=(),
+                          max_bytes: int | None = None) -> dict:
   """Flax variables shaped like `template` (e.g. `jax.eval_shape(model.init, ...)`).
 
   Every key is renamed (`torch_key`) and put in the Flax layout, then merged into
@@ -952,7 +953,8 @@ def from_torch_state_dict(state: Mapping[str, np.ndarray], template: Mapping[str
     names[key] = name
     loaded[key] = to_flax_layout(np.asarray(value), tuple(want[key].shape) if key in want else ())
   names.update({k: n for n, k in index.items() if k not in names})
-  return merge_variables(loaded, template, dont_load, source, names=names.get)
+  return merge_variables(loaded, template, dont_load, source, names=names.get,
+                         max_bytes=max_bytes)
 
 
 # --------------------------------------------------------------------------- own .npz format
@@ -1178,7 +1180,7 @@ def _dont_load_patterns(dont_load) -> list[re.Pattern]:
 
 
 def merge_variables(loaded: Mapping, template: Mapping[str, Any], dont_load=(),
-                    source: str = 'checkpoint', names=None) -> dict:
+                    source: str = 'checkpoint', names=None, max_bytes: int | None = None) -> dict:
   """`template` ({'params', 'batch_stats'} nested, arrays or `jax.ShapeDtypeStruct`s)
   with every leaf taken from `loaded` (nested, or flat with tuple keys), strictly.
 
@@ -1192,7 +1194,10 @@ def merge_variables(loaded: Mapping, template: Mapping[str, Any], dont_load=(),
   loaded leaf is dropped. A pattern that matches no key is an error too (a
   typo would load silently otherwise). Loaded values are refused with their key
   named unless real and finite, and cast to the template's dtype (numpy).
-  `names(key)`: how an error names a key (None: the Flax path).
+  `names(key)`: how an error names a key (None: the Flax path). The variables made
+  (the leaves not in `dont_load`) are at most `max_bytes` (default `DEFAULT_MAX_BYTES`),
+  checked before any cast: a small int8 file whose stored config describes a huge model
+  is refused, not cast to float32.
   """
   patterns = _dont_load_patterns(dont_load)
   have = dict(loaded) if loaded and isinstance(next(iter(loaded)), tuple) else (
@@ -1214,6 +1219,12 @@ def merge_variables(loaded: Mapping, template: Mapping[str, Any], dont_load=(),
                                   ('dont_load patterns that match no key', unused)) if items]
   if any('mask_token' in k for k in unexpected):
     problems.append('the mask_token_* keys mean this is an XoFTR_Pretrain (MIM) checkpoint')
+  limit = _limit(max_bytes)
+  need = sum(math.prod(spec.shape) * np.dtype(spec.dtype).itemsize
+             for k, spec in want.items() if not skip(k))
+  if need > limit:
+    raise CheckpointError(f'{source}: the model of this configuration has {need:,} bytes of '
+                          f'variables, over the {limit:,}-byte limit (max_bytes)')
   if problems:
     raise CheckpointError(
         f'{source} does not fit this model configuration (is it another architecture or '
@@ -1268,21 +1279,17 @@ class WeightsFile:
   variables: dict | None          # a project `.npz` or a train.py run: Flax variables as stored
   state_dict: dict | None         # an official checkpoint: the PyTorch state dict
 
-  def for_model(self, template: Mapping[str, Any], dont_load=(),
-                max_bytes: int | None = None) -> dict:
-    """Variables for `template` (`merge_variables`: strict but for `dont_load`), with
-    missing/unexpected/mismatched keys listed on error. The template's variables are at
-    most `max_bytes` (default `DEFAULT_MAX_BYTES`), checked before any value is cast to
-    them: a small int8 file with a stored config of a huge model is refused, not cast."""
-    limit = _limit(max_bytes)
-    need = sum(math.prod(leaf.shape) * np.dtype(leaf.dtype).itemsize
-               for leaf in traverse_util.flatten_dict(dict(template)).values())
-    if need > limit:
-      raise CheckpointError(f'{self.path}: the model of this configuration has {need:,} bytes '
-                            f'of variables, over the {limit:,}-byte limit (max_bytes)')
+  max_bytes: int | None = None    # the limit it was read with; its variables' too
+
+  def for_model(self, template: Mapping[str, Any], dont_load=()) -> dict:
+    """Variables for `template` (`merge_variables`: strict but for `dont_load`, the
+    variables cast to at most `max_bytes`), with missing/unexpected/mismatched keys listed
+    on error."""
     if self.variables is not None:
-      return merge_variables(self.variables, template, dont_load, str(self.path))
-    return from_torch_state_dict(self.state_dict, template, str(self.path), dont_load)
+      return merge_variables(self.variables, template, dont_load, str(self.path),
+                             max_bytes=self.max_bytes)
+    return from_torch_state_dict(self.state_dict, template, str(self.path), dont_load,
+                                 self.max_bytes)
 
 
 def open_weights(path, max_bytes: int | None = None) -> WeightsFile:
@@ -1290,16 +1297,16 @@ def open_weights(path, max_bytes: int | None = None) -> WeightsFile:
   train.py run directory (its latest checkpoint's parameters and statistics)."""
   path = pathlib.Path(path)
   if path.is_dir():
-    return WeightsFile(path, None, read_run_variables(path)[0], None)
+    return WeightsFile(path, None, read_run_variables(path)[0], None, max_bytes)
   if path.suffix == '.npz':
     variables, config = load(path, max_bytes)
-    return WeightsFile(path, config, variables, None)
+    return WeightsFile(path, config, variables, None, max_bytes)
   read = read_safetensors if path.suffix == '.safetensors' else read_torch_state_dict
-  return WeightsFile(path, None, None, read(path, max_bytes))
+  return WeightsFile(path, None, None, read(path, max_bytes), max_bytes)
 
 
 def read_weights(path, template: Mapping[str, Any], max_bytes: int | None = None,
                  dont_load=()) -> dict:
   """Variables for `template` from an official torch checkpoint, a project `.npz` or a
   train.py run directory (`open_weights`, `WeightsFile.for_model`)."""
-  return open_weights(path, max_bytes).for_model(template, dont_load, max_bytes)
+  return open_weights(path, max_bytes).for_model(template, dont_load)

@@ -70,6 +70,11 @@ def check_output(flag: str, path: str, inputs=()) -> pathlib.Path:
   if not path:
     raise UsageError(f'{flag}: empty path')
   out = pathlib.Path(path)
+  if (len(os.fsencode(out.name)) > MAX_NAME_BYTES
+      or len(os.fsencode(os.path.abspath(out))) >= MAX_PATH_BYTES):
+    from xoftr_jax import checkpoint  # pylint: disable=import-outside-toplevel
+    raise UsageError(f'{flag} {checkpoint.shown(path, 300)}: a name over {MAX_NAME_BYTES} bytes '
+                     f'or a path over {MAX_PATH_BYTES - 1:,}')
   if out.is_dir():
     raise UsageError(f'{flag} {path}: is a directory; give a file name')
   if out.exists() and not out.is_file():
@@ -81,7 +86,27 @@ def check_output(flag: str, path: str, inputs=()) -> pathlib.Path:
     raise UsageError(f'{flag} {path}: not writable')
   if any(other and same_file(out, other) for other in inputs):
     raise UsageError(f'{flag} {path}: is an input file; give another name')
+  if in_package(out):
+    raise UsageError(f'{flag} {path}: is in the installed xoftr-jax package (its code, configs '
+                     'or shipped weights); give another place')
   return out
+
+
+def _package_dirs() -> list[str]:
+  """The directories of the package's files (configs/ and tools/ are installed apart)."""
+  import importlib.util  # pylint: disable=import-outside-toplevel
+  dirs = [os.path.dirname(os.path.realpath(xoftr_jax.__file__))]
+  for name in ('xoftr_jax.configs', 'xoftr_jax.tools'):
+    spec = importlib.util.find_spec(name)
+    dirs += [os.path.realpath(d) for d in (spec.submodule_search_locations or [])] if spec else []
+  return dirs
+
+
+def in_package(path) -> bool:
+  """Whether `path` (links resolved) lies in the package: every run reads its configs
+  (xoftr_default.py, the base of the others) and may read its shipped weights."""
+  resolved = os.path.realpath(path)
+  return any(os.path.commonpath([resolved, d]) == d for d in _package_dirs())
 
 
 def _file_id(path):
@@ -131,6 +156,7 @@ MAX_PAIRS_LINE_BYTES = 1 << 14    # one line: two paths
 MAX_PAIRS_PATH_CHARS = 1 << 26    # all their paths, joined to the file's directory
 MAX_PAIRS_LINES = 10 * MAX_PAIRS  # blank and comment lines included (~1.3 s to read)
 MAX_NAME_BYTES = 255              # of an output file name (ext4, XFS, APFS, NTFS)
+MAX_PATH_BYTES = 4096             # Linux's PATH_MAX, its NUL included
 
 
 def read_pairs(path: str) -> list[tuple[str, str]]:
@@ -200,6 +226,12 @@ def _check_pairs_mode(args) -> None:
   out = pathlib.Path(args.output_dir)
   if out.exists() and not out.is_dir():
     raise UsageError(f'--output-dir {out}: exists and is not a directory')
+  if in_package(out):
+    raise UsageError(f'--output-dir {out}: is in the installed xoftr-jax package; give another '
+                     'place')
+  if len(os.fsencode(os.path.abspath(out))) + 1 + MAX_NAME_BYTES >= MAX_PATH_BYTES:
+    raise UsageError(f'--output-dir {out}: too deep: a file in it could have a path over '
+                     f'{MAX_PATH_BYTES - 1:,} bytes')
   if not out.parent.is_dir():
     raise UsageError(f'--output-dir {out}: the directory {out.parent} does not exist')
   args.pair_list = read_pairs(args.pairs)   # before the directory is made: nothing left on error
@@ -216,12 +248,9 @@ def _check_pairs_mode(args) -> None:
 
 
 def _read_files(args) -> list:
-  """The weights and config files a command reads: `--weights` or the shipped file, and the
-  file of `--config` (a path, or a name in configs/), which no output may replace."""
-  from xoftr_jax import pretrained  # pylint: disable=import-outside-toplevel  (no JAX)
-  files = [args.weights or pretrained.location()]
-  if args.config:
-    files.append(config_utils.config_file(args.config))
+  """`--weights` and the file of `--config` (a path, or a name in configs/), which no output
+  may replace (nor any file of the package: `in_package`)."""
+  files = [args.weights, config_utils.config_file(args.config) if args.config else None]
   return [f for f in files if f]
 
 

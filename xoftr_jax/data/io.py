@@ -27,6 +27,11 @@ class _Refused(Exception):
 
 
 _SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # start-of-frame markers
+# The markers libjpeg's read_markers takes between segments (frames, tables, restarts, EOI,
+# DNL, DRI, APPn, COM); it refuses the others there, but in a scan with restarts it skips a
+# reserved one (0x01-0xBF) and decodes what follows, which the walk would have jumped over.
+_JPEG_MARKERS = frozenset([*range(0xC0, 0xD8), 0xD9, 0xDA, 0xDB, 0xDC, 0xDD, *range(0xE0, 0xF0),
+                           0xFE])
 _FF_RUN = re.compile(rb'\xff+')
 _NEXT_MARKER = re.compile(rb'\xff(?![\x00\xd0-\xd7\xff])')
 MAX_JPEG_SCANS = 256          # a progressive JPEG has ~10; each costs a pass over the image
@@ -45,19 +50,23 @@ def _jpeg_scan(data: bytes):
   pos, wh, scans = 2, None, 0
   for _ in range(1 << 16):
     pos = _FF_RUN.match(data, pos).end() - 1 if data[pos:pos + 2] == b'\xff\xff' else pos  # fill
-    if data[pos:pos + 1] != b'\xff' or pos + 1 >= len(data):
+    if pos + 1 >= len(data):
       return wh, False
+    if data[pos] != 0xFF or data[pos + 1] == 0x00:   # libjpeg skips them, to read what follows
+      raise _Refused(f'bytes between JPEG segments at offset {pos:,}')
     kind = data[pos + 1]
+    if kind not in _JPEG_MARKERS:
+      raise _Refused(f'the reserved JPEG marker FF {kind:02X} at offset {pos:,}')
     if kind == 0xD9:
       return wh, True
-    if kind == 0x00:   # libjpeg skips an FF 00 here and reads on: it would see other segments
-      raise _Refused('bytes between JPEG segments (FF 00)')
-    if kind in (0x01, 0xD8) or 0xD0 <= kind <= 0xD7:
+    if 0xD0 <= kind <= 0xD7:
       pos += 2
       continue
     length = int.from_bytes(data[pos + 2:pos + 4], 'big')
-    if length < 2 or pos + 2 + length > len(data):
+    if pos + 4 > len(data) or pos + 2 + length > len(data):
       return wh, False
+    if length < 2:
+      raise _Refused(f'a JPEG segment of length {length} at offset {pos:,}')
     if kind in _SOF:
       if wh is not None:                                    # libjpeg refuses a second frame
         raise _Refused('a second JPEG frame')
@@ -72,7 +81,7 @@ def _jpeg_scan(data: bytes):
       if marker is None:
         return wh, False
       pos = marker.start()
-  return wh, False
+  raise _Refused('more than 65,536 JPEG segments')
 
 
 def _png_ends(f, size: int) -> bool:
@@ -85,13 +94,17 @@ def _png_ends(f, size: int) -> bool:
     if len(head) < 8:
       return False
     pos += 12 + int.from_bytes(head[:4], 'big')
-    compressed += head[4:8] in _PNG_COMPRESSED
+    if head[4:8] == b'iTXt':   # inflated only if compressed: keyword, NUL, flag 1
+      _, nul, rest = f.read(81).partition(b'\x00')
+      compressed += bool(nul) and rest[:1] == b'\x01'
+    else:
+      compressed += head[4:8] in _PNG_COMPRESSED
     if compressed > MAX_PNG_COMPRESSED_CHUNKS:
       raise _Refused(f'more than {MAX_PNG_COMPRESSED_CHUNKS} compressed PNG chunks (zTXt, '
                      'iTXt, iCCP)')
     if head[4:8] == b'IEND':
       return pos <= size
-  return False
+  raise _Refused('more than 2^20 PNG chunks')
 
 
 def _tiff_size(f, head: bytes):
@@ -171,7 +184,8 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
         if chunk == b'VP8X':
           wh = 1 + le(24, 27), 1 + le(27, 30)
         elif chunk == b'VP8L' and len(b) >= 25:
-          wh = 1 + (b[21] | (b[22] & 0x3F) << 8), 1 + (b[22] >> 6 | b[23] << 2 | (b[24] & 0x0F) << 10)
+          wh = (1 + (b[21] | (b[22] & 0x3F) << 8),
+                1 + (b[22] >> 6 | b[23] << 2 | (b[24] & 0x0F) << 10))
         elif chunk == b'VP8 ' and len(b) >= 30:
           wh = le(26, 28) & 0x3FFF, le(28, 30) & 0x3FFF
       elif head[:1] == b'P' and head[1:2] in b'123456fF' and len(head) > 2:
