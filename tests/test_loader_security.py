@@ -906,7 +906,7 @@ def test_cli_bad_flags_and_outputs_before_any_work(tmp_path, images, capsys, mon
   monkeypatch.setattr(api.Matcher, 'from_checkpoint',
                       classmethod(lambda *a, **k: pytest.fail('weights loaded before the check')))
   from xoftr_jax import config_utils, pretrained  # pylint: disable=import-outside-toplevel
-  flags = [f.format(tmp=tmp_path, image=images[0], shipped=pretrained.location(),
+  flags = [f.format(tmp=tmp_path, image=images[0], shipped=pretrained.path(),
                     configs=config_utils.config_file('xoftr_small').parent) for f in flags]
   (tmp_path / 'cfg.py').write_text('# a config file: an input\n')
   (tmp_path / 'link.png').symlink_to(tmp_path / 'm.png')   # dangling: m.png is not written yet

@@ -42,16 +42,12 @@ def sha256(path: str | pathlib.Path) -> str:
   return digest.hexdigest()
 
 
-def location(name: str = DEFAULT) -> pathlib.Path:
-  """Where the file of the shipped weights `name` lives (not read: see `path`)."""
-  if name not in SHIPPED:
-    raise ValueError(f'unknown shipped weights {name!r}; known: {sorted(SHIPPED)}')
-  return WEIGHTS_DIR / SHIPPED[name].filename
-
-
 def path(name: str = DEFAULT) -> pathlib.Path:
   """The verified file of the shipped weights `name` (see `SHIPPED`)."""
-  file, entry = location(name), SHIPPED[name]
+  if name not in SHIPPED:
+    raise ValueError(f'unknown shipped weights {name!r}; known: {sorted(SHIPPED)}')
+  entry = SHIPPED[name]
+  file = WEIGHTS_DIR / entry.filename
   if not file.is_file():
     raise FileNotFoundError(f'the shipped weights file {file} is missing: the installation is '
                             'incomplete (reinstall xoftr-jax)')
