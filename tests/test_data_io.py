@@ -267,8 +267,15 @@ def test_tiff_tiles_and_jpeg_scans_are_bounded(tmp_path):
   sos = data.index(b'\xff\xda')
   end = data.index(b'\xff\xd9', sos)
   (tmp_path / 'scans.jpg').write_bytes(data[:sos] + data[sos:end] * 300 + b'\xff\xd9')
-  with pytest.raises(ValueError, match='scans.jpg.: refused header .more than 256 JPEG scans'):
+  with pytest.raises(ValueError, match='scans.jpg.: refused header .JPEG scans over 256 or'):
     io.check_image_file(tmp_path / 'scans.jpg')
+  # Each scan costs its components x its band: 16 full gray scans are 16 x 64 = 1024 coefficient
+  # passes, the limit (255 refinement scans of 63 coefficients took 16 s at 8192^2).
+  (tmp_path / 'cost.jpg').write_bytes(data[:sos] + data[sos:end] * 16 + b'\xff\xd9')
+  assert io.check_image_file(tmp_path / 'cost.jpg') == (16, 16)
+  (tmp_path / 'cost.jpg').write_bytes(data[:sos] + data[sos:end] * 17 + b'\xff\xd9')
+  with pytest.raises(ValueError, match='costing over 1024 coefficient passes'):
+    io.check_image_file(tmp_path / 'cost.jpg')
   progressive = cv2.imencode('.jpg', np.zeros((64, 48, 3), np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
   (tmp_path / 'p.jpg').write_bytes(progressive[1].tobytes())
   assert io.check_image_file(tmp_path / 'p.jpg') == (48, 64)
@@ -319,7 +326,7 @@ def test_jpeg_marker_codes_libjpeg_refuses_are_refused(tmp_path):
   for code in (0x01, 0x02, 0x7F, 0xBF, 0xF0):
     hidden = rst[:end] + bytes([0xFF, code, 0x00, 0x04, 0xAB, 0xCD]) + rst[end:]
     (tmp_path / 'r.jpg').write_bytes(hidden)
-    with pytest.raises(ValueError, match=f'reserved JPEG marker FF {code:02X}'):
+    with pytest.raises(ValueError, match=f'JPEG marker FF {code:02X} at offset'):
       io.check_image_file(tmp_path / 'r.jpg')
   for garbage, why in ((b'\x12\x34', 'bytes between JPEG segments'),
                        (b'\xff\xfe\x00\x01', 'a JPEG segment of length 1')):

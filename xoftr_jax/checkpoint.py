@@ -60,7 +60,6 @@ import pickletools
 import re
 import struct
 import sys
-import tempfile
 import zipfile
 from collections import OrderedDict
 from typing import Any, Mapping
@@ -69,7 +68,7 @@ import ml_dtypes
 import numpy as np
 from flax import traverse_util
 
-from xoftr_jax import config_utils
+from xoftr_jax import config_utils, files
 
 FORMAT_KEY = '__xoftr_jax__'
 FORMAT_VERSION = 1
@@ -1003,21 +1002,8 @@ def save(path, variables: Mapping[str, Any], config=None) -> None:
 
 
 def write_npz(path, arrays) -> None:
-  """`arrays` ({name: array}) as an .npz at exactly `path`: written whole beside it, then
-  renamed into place, with the permissions a plain open() gives (mkstemp's are 0600)."""
-  path = pathlib.Path(path)
-  # The temporary name starts like the file's, cut so that it fits wherever the name does.
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name[:40]}.', suffix='.tmp')
-  try:
-    umask = os.umask(0)
-    os.umask(umask)
-    os.fchmod(fd, 0o666 & ~umask)
-    with os.fdopen(fd, 'wb') as f:
-      np.savez(f, **arrays)
-    os.replace(tmp, path)
-  except BaseException:
-    os.unlink(tmp)
-    raise
+  """`arrays` ({name: array}) as an .npz at exactly `path` (`files.write_atomic`)."""
+  files.write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
 # The header numpy writes (`np.lib.format`), matched exactly: numpy's own reader evaluates a

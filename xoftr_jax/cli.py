@@ -103,10 +103,14 @@ def _package_dirs() -> list[str]:
 
 
 def in_package(path) -> bool:
-  """Whether `path` (links resolved) lies in the package: every run reads its configs
-  (xoftr_default.py, the base of the others) and may read its shipped weights."""
-  resolved = os.path.realpath(path)
-  return any(os.path.commonpath([resolved, d]) == d for d in _package_dirs())
+  """Whether `path` lies in the package (every run reads its configs, xoftr_default.py the
+  base of the others, and may read its shipped weights): a directory of it, compared by
+  (device, inode) with links resolved (so case variants on a case-insensitive disk too), is
+  `path` or above it. A hard link of a package file elsewhere is not; outputs are written to
+  a new file and renamed (`files.write_atomic`), so it is never written through."""
+  ids = {_file_id(d) for d in _package_dirs()} - {None}
+  resolved = pathlib.Path(os.path.realpath(path))
+  return any(_file_id(d) in ids for d in (resolved, *resolved.parents))
 
 
 def _file_id(path):

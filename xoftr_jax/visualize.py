@@ -5,8 +5,12 @@ PIL); `save_matches` writes a file.
 """
 from __future__ import annotations
 
+import pathlib
+
 import cv2
 import numpy as np
+
+from xoftr_jax import files
 
 
 LINE_HEIGHT = 22
@@ -205,11 +209,19 @@ def draw_matches(image0: np.ndarray, image1: np.ndarray, keypoints0: np.ndarray,
   return np.ascontiguousarray(canvas[..., ::-1]) if order == 'bgr' else canvas
 
 
+def write_picture(path, image: np.ndarray) -> None:
+  """A BGR `image` encoded by `path`'s extension (PNG, JPEG, ...) and written whole, then
+  renamed into place (`files.write_atomic`)."""
+  ok, data = cv2.imencode(pathlib.Path(path).suffix or '.png', image)
+  if not ok:
+    raise OSError(f'could not encode the picture {path}')
+  files.write_atomic(path, lambda f: f.write(data.tobytes()))
+
+
 def save_matches(path, *args, **kwargs) -> None:
   """`draw_matches(...)` written to `path` (PNG/JPEG by extension; converted to BGR for OpenCV)."""
   kwargs['order'] = 'bgr'
-  if not cv2.imwrite(str(path), draw_matches(*args, **kwargs)):
-    raise OSError(f'could not write the match picture to {path}')
+  write_picture(path, draw_matches(*args, **kwargs))
 
 
 def _to_u8(image: np.ndarray, lo: float, hi: float) -> np.ndarray:

@@ -35,6 +35,10 @@ _JPEG_MARKERS = frozenset([*range(0xC0, 0xD8), 0xD9, 0xDA, 0xDB, 0xDC, 0xDD, *ra
 _FF_RUN = re.compile(rb'\xff+')
 _NEXT_MARKER = re.compile(rb'\xff(?![\x00\xd0-\xd7\xff])')
 MAX_JPEG_SCANS = 256          # a progressive JPEG has ~10; each costs a pass over the image
+# Each scan costs libjpeg its components x its spectral band (Se - Ss + 1) per block, even
+# when its data is a few EOB codes: 255 refinement scans of 63 coefficients in a 33-KB file
+# took 16 s at 8192^2. A baseline colour JPEG costs 192, libjpeg's progressive script 447.
+MAX_JPEG_SCAN_COST = 1024
 MAX_IMAGE_FILE_BYTES = 1 << 30
 # libpng inflates every zTXt / iTXt / iCCP chunk (up to ~8 MB each, from ~8 KB): 1000 of them
 # in a 64 x 64 PNG took 46 s. A real PNG has one profile and a few text chunks.
@@ -47,7 +51,7 @@ def _jpeg_scan(data: bytes):
   marker segments by their lengths and the entropy-coded data after each scan to its next
   marker, as a decoder does: an FF D9 inside a comment or thumbnail does not count. Bytes
   between segments (which libjpeg skips, to read what the walk would not) are refused."""
-  pos, wh, scans = 2, None, 0
+  pos, wh, scans, cost = 2, None, 0, 0
   for _ in range(1 << 16):
     pos = _FF_RUN.match(data, pos).end() - 1 if data[pos:pos + 2] == b'\xff\xff' else pos  # fill
     if pos + 1 >= len(data):
@@ -56,7 +60,8 @@ def _jpeg_scan(data: bytes):
       raise _Refused(f'bytes between JPEG segments at offset {pos:,}')
     kind = data[pos + 1]
     if kind not in _JPEG_MARKERS:
-      raise _Refused(f'the reserved JPEG marker FF {kind:02X} at offset {pos:,}')
+      raise _Refused(f'the JPEG marker FF {kind:02X} at offset {pos:,}, which libjpeg refuses '
+                     'between segments or skips in a scan (reserved, or TEM)')
     if kind == 0xD9:
       return wh, True
     if 0xD0 <= kind <= 0xD7:
@@ -72,11 +77,15 @@ def _jpeg_scan(data: bytes):
         raise _Refused('a second JPEG frame')
       wh = (int.from_bytes(data[pos + 7:pos + 9], 'big'),
             int.from_bytes(data[pos + 5:pos + 7], 'big'))
+    if kind == 0xDA:   # a scan: its components Ns and spectral band Ss..Se
+      ns = data[pos + 4]
+      ss, se = data[pos + 5 + 2 * ns:pos + 7 + 2 * ns].ljust(2, b'\x00')
+      scans, cost = scans + 1, cost + ns * (max(se, ss) - ss + 1)
+      if scans > MAX_JPEG_SCANS or cost > MAX_JPEG_SCAN_COST:   # each a pass over every block
+        raise _Refused(f'JPEG scans over {MAX_JPEG_SCANS} or costing over {MAX_JPEG_SCAN_COST} '
+                       'coefficient passes')
     pos += 2 + length
-    if kind == 0xDA:                                        # a scan: find the next marker
-      scans += 1
-      if scans > MAX_JPEG_SCANS:                            # each one a pass over every block
-        raise _Refused(f'more than {MAX_JPEG_SCANS} JPEG scans')
+    if kind == 0xDA:                                        # find the scan's next marker
       marker = _NEXT_MARKER.search(data, pos)   # not a stuffed FF 00, a restart or a fill
       if marker is None:
         return wh, False

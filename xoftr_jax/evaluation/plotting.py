@@ -38,9 +38,6 @@ def draw_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
                                 alpha=1.0, legend=False, order='bgr')
 
 
-def _write(path: str | pathlib.Path, image: np.ndarray) -> None:
-  if not cv2.imwrite(str(path), image):
-    raise OSError(f'could not write the picture {path}')
 
 
 def save_homography_figure(path, sample, h_gt: np.ndarray, method: str,
@@ -53,7 +50,8 @@ def save_homography_figure(path, sample, h_gt: np.ndarray, method: str,
     correct = np.zeros(0, bool)
   text = [method, f'matches {sample.num_matches}  inliers {sample.num_inliers}  '
           f'correct {int(correct.sum())}', f'corner error {sample.corner_error:.2f} px']
-  _write(path, draw_matches(sample.image0, sample.image1, kpts0, kpts1, correct, text))
+  picture = draw_matches(sample.image0, sample.image1, kpts0, kpts1, correct, text)
+  visualize.write_picture(path, picture)
 
 
 def save_case_figure(path, case, matches: Mapping[str, np.ndarray], correct: np.ndarray,
@@ -69,7 +67,7 @@ def save_case_figure(path, case, matches: Mapping[str, np.ndarray], correct: np.
     text.append('no true correspondence: every match is wrong')
   else:
     text.append(f'corner error {row["corner_error"]:.2f} px')
-  _write(path, draw_matches(case.image0, case.image1, kpts0, kpts1, correct, text))
+  visualize.write_picture(path, draw_matches(case.image0, case.image1, kpts0, kpts1, correct, text))
 
 
 def save_pose_figure(path, image0: np.ndarray, image1: np.ndarray,
@@ -80,7 +78,8 @@ def save_pose_figure(path, image0: np.ndarray, image1: np.ndarray,
   correct = np.asarray(epi_errs)[inliers] < thr
   lines = list(text) + [f'inliers {int(inliers.sum())}/{len(inliers)}  '
                         f'correct {int(correct.sum())} (epi < {thr:.0e})']
-  _write(path, draw_matches(image0, image1, kpts0[inliers], kpts1[inliers], correct, lines))
+  picture = draw_matches(image0, image1, kpts0[inliers], kpts1[inliers], correct, lines)
+  visualize.write_picture(path, picture)
 
 
 def draw_auc_curves(errors: Mapping[str, np.ndarray], thresholds: Sequence[float],
@@ -134,4 +133,4 @@ def draw_auc_curves(errors: Mapping[str, np.ndarray], thresholds: Sequence[float
 
 def save_auc_curves(path, *args, **kwargs) -> None:
   """`draw_auc_curves(...)` written to `path`."""
-  _write(path, draw_auc_curves(*args, **kwargs))
+  visualize.write_picture(path, draw_auc_curves(*args, **kwargs))
