@@ -116,6 +116,8 @@ def test_pair_output_names_fit_a_file_name(tmp_path):
     assert len(name.encode()) <= cli.MAX_NAME_BYTES and name.startswith('00007_')
     assert name.endswith('.npz') and (name[6:9] in ('vvv', 'ééé'))
   assert cli.pair_output_name(0, 1, ('a/im0.png', 'b/im1.png')) == '00000_im0_im1.npz'
+  undecodable = os.fsdecode(b'caf\xe9.png')   # a Latin-1 name on a UTF-8 system: kept whole
+  assert cli.pair_output_name(0, 1, (undecodable, 'b.png')) == f'00000_{undecodable[:-4]}_b.npz'
   from xoftr_jax import checkpoint  # pylint: disable=import-outside-toplevel
   longest = tmp_path / cli.pair_output_name(7, 12, ('v' * 200, 't' * 200))
   checkpoint.write_npz(longest, {'x': np.zeros(2)})   # its temporary name fits too

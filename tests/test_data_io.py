@@ -267,28 +267,36 @@ def test_tiff_tiles_and_jpeg_scans_are_bounded(tmp_path):
   sos = data.index(b'\xff\xda')
   end = data.index(b'\xff\xd9', sos)
   (tmp_path / 'scans.jpg').write_bytes(data[:sos] + data[sos:end] * 300 + b'\xff\xd9')
-  with pytest.raises(ValueError, match='scans.jpg.: refused header .JPEG scans over 256 or'):
+  with pytest.raises(ValueError, match='scans.jpg.: refused header .JPEG scans costing more'):
     io.check_image_file(tmp_path / 'scans.jpg')
   # Each scan costs its components x its band: 16 full gray scans are 16 x 64 = 1024 coefficient
   # passes, the limit (255 refinement scans of 63 coefficients took 16 s at 8192^2).
   (tmp_path / 'cost.jpg').write_bytes(data[:sos] + data[sos:end] * 16 + b'\xff\xd9')
   assert io.check_image_file(tmp_path / 'cost.jpg') == (16, 16)
   (tmp_path / 'cost.jpg').write_bytes(data[:sos] + data[sos:end] * 17 + b'\xff\xd9')
-  with pytest.raises(ValueError, match='costing over 1024 coefficient passes'):
+  with pytest.raises(ValueError, match='costing more than 1024 coefficient passes'):
     io.check_image_file(tmp_path / 'cost.jpg')
   progressive = cv2.imencode('.jpg', np.zeros((64, 48, 3), np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
   (tmp_path / 'p.jpg').write_bytes(progressive[1].tobytes())
   assert io.check_image_file(tmp_path / 'p.jpg') == (48, 64)
 
 
-def test_jpeg_bytes_between_segments_and_png_compressed_chunks_are_refused(tmp_path):
-  """libjpeg skips an FF 00 between segments and reads on, so a 169-byte file whose walk
-  saw an 8 x 8 frame decoded to 16384 x 16384 (the frame hidden behind `FF 00 LL LL`);
-  libpng inflates every zTXt chunk (1000 in a 64 x 64 PNG: 46 s)."""
+def test_jpeg_bytes_between_segments_are_skipped_as_libjpeg_skips_them(tmp_path):
+  """libjpeg skips stray bytes and an FF 00 between segments and reads on (a walk that read
+  `FF 00 LL LL` as a segment saw an 8 x 8 frame where libjpeg decoded a hidden 16384 x
+  16384 one); the walk now reaches the marker libjpeg reaches. libpng inflates every zTXt
+  chunk (1000 in a 64 x 64 PNG: 46 s)."""
   data = cv2.imencode('.jpg', np.zeros((8, 8), np.uint8))[1].tobytes()
-  (tmp_path / 'ff00.jpg').write_bytes(data[:2] + b'\xff\x00\x00\x04' + data[2:])
-  with pytest.raises(ValueError, match=r"ff00.jpg': refused header \(bytes between JPEG"):
-    io.check_image_file(tmp_path / 'ff00.jpg')
+  dqt = data.index(b'\xff\xdb')
+  for stray in (b'\xff\x00\x00\x04', b'\x00\x00', b'\x12\xff\x00\xff'):
+    assert _checked_bytes(data[:dqt] + stray + data[dqt:], tmp_path) == (8, 8)
+  sof = bytes.fromhex('ffc0000b08400040000101110000')   # a 16384 x 16384 frame, one component
+  (tmp_path / 'hidden.jpg').write_bytes(data[:2] + b'\xff\x00\x00\x10' + sof + data[2:])
+  with pytest.raises(ValueError, match='a second JPEG frame'):   # the hidden one is read first
+    io.check_image_file(tmp_path / 'hidden.jpg')
+  (tmp_path / 'hidden.jpg').write_bytes(data[:2] + b'\xff\x00\x00\x10' + sof + b'\xff\xd9')
+  with pytest.raises(ValueError, match='16384 x 16384 pixels, over the limit'):
+    io.check_image_file(tmp_path / 'hidden.jpg')
   png = cv2.imencode('.png', np.zeros((8, 8), np.uint8))[1].tobytes()
   ztxt = b'k\x00\x00' + zlib.compress(b'\x00' * 4096)
   chunk = (struct.pack('>I', len(ztxt)) + b'zTXt' + ztxt
@@ -316,9 +324,10 @@ def _checked_bytes(data: bytes, tmp_path):
 
 
 def test_jpeg_marker_codes_libjpeg_refuses_are_refused(tmp_path):
-  """In a scan with restarts libjpeg skips a reserved marker (FF 01-BF) and decodes the
-  scans behind it, which the walk had jumped over as a segment (2,000 hidden scans in a
-  20-KB file: 54 s); between segments libjpeg refuses them. Restart markers stay legal."""
+  """The walk refuses the marker codes it does not take (reserved, TEM, JPGn) wherever it
+  meets them: in a scan with restarts libjpeg skips a reserved one and decodes the scans
+  behind it, which a walk that read it as a segment had jumped over (2,000 hidden scans in
+  a 20-KB file: 54 s). Restart markers, a short segment and a second SOI are checked too."""
   image = np.random.default_rng(2).integers(0, 256, (64, 64), np.uint8)
   rst = cv2.imencode('.jpg', image, [cv2.IMWRITE_JPEG_RST_INTERVAL, 1])[1].tobytes()
   assert b'\xff\xdd' in rst and _checked_bytes(rst, tmp_path) == (64, 64)
@@ -328,8 +337,9 @@ def test_jpeg_marker_codes_libjpeg_refuses_are_refused(tmp_path):
     (tmp_path / 'r.jpg').write_bytes(hidden)
     with pytest.raises(ValueError, match=f'JPEG marker FF {code:02X} at offset'):
       io.check_image_file(tmp_path / 'r.jpg')
-  for garbage, why in ((b'\x12\x34', 'bytes between JPEG segments'),
-                       (b'\xff\xfe\x00\x01', 'a JPEG segment of length 1')):
+  for garbage, why in ((b'\xff\xd8', 'a second JPEG start-of-image'),
+                       (b'\xff\xfe\x00\x01', 'a JPEG segment of length 1'),
+                       (b'\xff\xda\x00\x02', 'a JPEG scan header of length 2')):
     (tmp_path / 'g.jpg').write_bytes(rst[:2] + garbage + rst[2:])
     with pytest.raises(ValueError, match=why):
       io.check_image_file(tmp_path / 'g.jpg')

@@ -890,6 +890,7 @@ def test_cli_refuses_hostile_weights_in_one_line(tmp_path, images, capsys):
     (['--output', ''], '--output: empty path'),
     (['--plot', ''], '--plot: empty path'),
     (['--output', '{tmp}/' + 'm' * 256 + '.npz'], 'a name over 255 bytes'),   # before the work
+    (['--output', '{deep}/a.npz'], 'or a path over 4,095'),   # its temporary name would not fit
     (['--config', '{tmp}/cfg.py', '--output', '{tmp}/cfg.py'], 'is an input file'),   # the config too
     (['--config', 'xoftr_small', '--output', '{configs}/xoftr_small.py'], 'is an input file|is in'),
     (['--output', '{shipped}'], 'is in the installed xoftr-jax package'),   # the default weights
@@ -906,7 +907,11 @@ def test_cli_bad_flags_and_outputs_before_any_work(tmp_path, images, capsys, mon
   monkeypatch.setattr(api.Matcher, 'from_checkpoint',
                       classmethod(lambda *a, **k: pytest.fail('weights loaded before the check')))
   from xoftr_jax import config_utils, pretrained  # pylint: disable=import-outside-toplevel
-  flags = [f.format(tmp=tmp_path, image=images[0], shipped=pretrained.path(),
+  deep = tmp_path   # 4,085 bytes: deep/a.npz fits PATH_MAX, its temporary name does not
+  while len(os.fsencode(deep)) < 4085:
+    deep = deep / ('d' * max(1, min(250, 4085 - len(os.fsencode(deep)) - 1)))
+  deep.mkdir(parents=True)
+  flags = [f.format(tmp=tmp_path, image=images[0], shipped=pretrained.path(), deep=deep,
                     configs=config_utils.config_file('xoftr_small').parent) for f in flags]
   (tmp_path / 'cfg.py').write_text('# a config file: an input\n')
   (tmp_path / 'link.png').symlink_to(tmp_path / 'm.png')   # dangling: m.png is not written yet

@@ -425,11 +425,13 @@ def _rebuild_tensor(storage, offset, size, stride, requires_grad=False, backward
     raise CheckpointError(f'_rebuild_tensor_v2 is given {shown(storage)} instead of a storage of '
                           'the archive')
   if not _is_index(offset):
-    raise CheckpointError(f'tensor of {storage!r}: offset {shown(offset)} is not a non-negative int')
+    raise CheckpointError(f'tensor of {storage!r}: offset {shown(offset)} is not a '
+                          'non-negative int')
   if (type(size) is not tuple or type(stride) is not tuple or len(size) != len(stride)
       or len(size) > _MAX_NDIM or not all(_is_index(n) for n in size + stride)):
-    raise CheckpointError(f'tensor of {storage!r}: size {shown(size)} / stride {shown(stride)} are not '
-                          f'tuples of at most {_MAX_NDIM} non-negative ints of equal length')
+    raise CheckpointError(f'tensor of {storage!r}: size {shown(size)} / stride {shown(stride)} '
+                          f'are not tuples of at most {_MAX_NDIM} non-negative ints of equal '
+                          'length')
   if (type(requires_grad) is not bool or extra or type(backward_hooks) not in (dict, _StateDict)
       or backward_hooks or metadata not in (None, {})):
     raise CheckpointError(f'tensor of {storage!r}: unexpected arguments (requires_grad, '

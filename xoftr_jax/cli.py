@@ -30,7 +30,7 @@ import warnings
 import numpy as np
 
 import xoftr_jax
-from xoftr_jax import config_utils, runtime
+from xoftr_jax import config_utils, files, runtime
 
 
 class UsageError(Exception):
@@ -70,8 +70,9 @@ def check_output(flag: str, path: str, inputs=()) -> pathlib.Path:
   if not path:
     raise UsageError(f'{flag}: empty path')
   out = pathlib.Path(path)
+  longest = files.longest_name_bytes(out.name)   # the name, or the temporary one written first
   if (len(os.fsencode(out.name)) > MAX_NAME_BYTES
-      or len(os.fsencode(os.path.abspath(out))) >= MAX_PATH_BYTES):
+      or len(os.fsencode(os.path.abspath(out.parent))) + 1 + longest >= MAX_PATH_BYTES):
     from xoftr_jax import checkpoint  # pylint: disable=import-outside-toplevel
     raise UsageError(f'{flag} {checkpoint.shown(path, 300)}: a name over {MAX_NAME_BYTES} bytes '
                      f'or a path over {MAX_PATH_BYTES - 1:,}')
@@ -331,11 +332,15 @@ def _report(args, result, seconds: float, image0, image1, text=None) -> None:
 
 def pair_output_name(i: int, count: int, pair) -> str:
   """`NNNNN_STEM0_STEM1.npz`: pair `i` of `count` in a pairs file, the stems cut (whole
-  characters) so that the name fits `MAX_NAME_BYTES` bytes of UTF-8; NNNNN keeps it unique."""
+  characters) so that the name fits `MAX_NAME_BYTES` bytes; NNNNN keeps it unique."""
   prefix = f'{i:0{max(5, len(str(count - 1)))}d}_'
   budget = (MAX_NAME_BYTES - len(prefix) - len('_.npz')) // 2
-  stems = [pathlib.Path(p).stem.encode('utf-8', 'surrogateescape')[:budget]
-           .decode('utf-8', 'ignore') for p in pair]
+  stems = []
+  for image in pair:   # whole characters off the end, counted as the file system's bytes
+    stem = pathlib.Path(image).stem[:budget]
+    while len(os.fsencode(stem)) > budget:
+      stem = stem[:-1]
+    stems.append(stem)
   return prefix + '_'.join(stems) + '.npz'
 
 

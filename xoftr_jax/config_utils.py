@@ -46,15 +46,23 @@ _DTYPES = ('float32', 'bfloat16')
 COMPUTE_DTYPES = ('auto', 'float32', 'bfloat16')
 
 
+def _split_variant(name_or_path: str) -> tuple[str, str, str]:
+  """(name or path, ':' or '', ARG) of `NAME:ARG` / `PATH:ARG`; a file whose own path holds
+  a ':' is taken whole."""
+  if pathlib.Path(name_or_path).is_file():
+    return name_or_path, '', ''
+  head, sep, arg = name_or_path.rpartition(':')
+  return (head, sep, arg) if sep else (name_or_path, '', '')
+
+
 def config_file(name_or_path: str) -> pathlib.Path | None:
   """The .py file `load_config(name_or_path)` runs (a name in configs/, a path, either
-  with `:ARG`), found without running it; None if there is none."""
-  name = name_or_path
-  if not pathlib.Path(name).is_file():
-    head, sep, _ = name.rpartition(':')
-    name = head if sep else name
-  if name.endswith('.py'):
+  with `:ARG`); None if there is none. A name is looked up, not run."""
+  name = _split_variant(name_or_path)[0]
+  if pathlib.Path(name).suffix == '.py':
     return pathlib.Path(name) if pathlib.Path(name).is_file() else None
+  if '.' in name:   # find_spec would import (run) a parent module
+    return None
   try:
     spec = importlib.util.find_spec(f'xoftr_jax.configs.{name}')
   except (ImportError, ValueError):
@@ -66,10 +74,8 @@ def load_config(name_or_path: str = 'xoftr_default') -> ml_collections.ConfigDic
   """`get_config()` of `configs/<name>.py` (e.g. 'xoftr_small') or of a config file path;
   `NAME:ARG` / `PATH:ARG` calls `get_config(ARG)` (a variant, as absl's config flags do).
   A config file whose own path holds a ':' is loaded as it is."""
-  given, sep, arg = name_or_path, '', ''
-  if not pathlib.Path(given).is_file():
-    head, sep, arg = given.rpartition(':')
-    name_or_path = head if sep else given
+  given = name_or_path
+  name_or_path, sep, arg = _split_variant(given)
   path = pathlib.Path(name_or_path)
   if path.suffix == '.py':
     if not path.is_file():

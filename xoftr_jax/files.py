@@ -12,12 +12,23 @@ import tempfile
 from typing import BinaryIO, Callable
 
 
+def temporary_prefix(name: str) -> str:
+  """The start of the temporary file's name beside `name` (then 8 random characters and
+  `.tmp`): cut, so that it fits wherever a short name does."""
+  return f'.{name[:40]}.'
+
+
+def longest_name_bytes(name: str) -> int:
+  """Bytes of the longer of `name` and its temporary name (both must fit the directory)."""
+  return max(len(os.fsencode(name)), len(os.fsencode(temporary_prefix(name))) + 12)
+
+
 def write_atomic(path, write: Callable[[BinaryIO], None]) -> None:
   """`write(f)` into a temporary file beside `path`, then renamed to exactly `path`, with
-  the permissions a plain open() gives (mkstemp's are 0600)."""
+  the permissions a plain open() gives a new file (mkstemp's are 0600). A file or link
+  already at `path` is replaced, not written through (its mode and link are not kept)."""
   path = pathlib.Path(path)
-  # The temporary name starts like the file's, cut so that it fits wherever the name does.
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name[:40]}.', suffix='.tmp')
+  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temporary_prefix(path.name), suffix='.tmp')
   try:
     umask = os.umask(0)
     os.umask(umask)

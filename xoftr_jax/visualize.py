@@ -95,7 +95,7 @@ def draw_matches(image0: np.ndarray, image1: np.ndarray, keypoints0: np.ndarray,
   `legend`, the counts (lines drawn / matches, inliers) and the colour key
   (the confidence scale with its range, or the inlier / outlier swatches).
   No band when there is nothing to write. `order='bgr'` gives OpenCV order
-  (for `cv2.imwrite`; `save_matches` does that).
+  (for `write_picture`; `save_matches` does that).
   """
   if order not in ORDERS:
     raise ValueError(f'order must be one of {ORDERS}, got {order!r}')

@@ -27,12 +27,13 @@ class _Refused(Exception):
 
 
 _SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # start-of-frame markers
-# The markers libjpeg's read_markers takes between segments (frames, tables, restarts, EOI,
-# DNL, DRI, APPn, COM); it refuses the others there, but in a scan with restarts it skips a
-# reserved one (0x01-0xBF) and decodes what follows, which the walk would have jumped over.
+# The markers the walk takes between segments (frames, tables, restarts, EOI, DNL, DRI,
+# APPn, COM). libjpeg refuses the other codes there but for TEM (FF 01), and in a scan with
+# restarts it skips a reserved one (0x01-0xBF) and decodes what follows, which the walk
+# would have jumped over as a segment.
 _JPEG_MARKERS = frozenset([*range(0xC0, 0xD8), 0xD9, 0xDA, 0xDB, 0xDC, 0xDD, *range(0xE0, 0xF0),
                            0xFE])
-_FF_RUN = re.compile(rb'\xff+')
+_MARKER = re.compile(rb'\xff+[^\x00\xff]')   # libjpeg's next_marker: garbage, FF 00, fills skipped
 _NEXT_MARKER = re.compile(rb'\xff(?![\x00\xd0-\xd7\xff])')
 MAX_JPEG_SCANS = 256          # a progressive JPEG has ~10; each costs a pass over the image
 # Each scan costs libjpeg its components x its spectral band (Se - Ss + 1) per block, even
@@ -50,15 +51,17 @@ def _jpeg_scan(data: bytes):
   """((w, h) of the frame or None, whether the end-of-image marker is reached), walking the
   marker segments by their lengths and the entropy-coded data after each scan to its next
   marker, as a decoder does: an FF D9 inside a comment or thumbnail does not count. Bytes
-  between segments (which libjpeg skips, to read what the walk would not) are refused."""
-  pos, wh, scans, cost = 2, None, 0, 0
+  between segments are skipped as libjpeg skips them (with its 'extraneous bytes' warning),
+  so the walk reads the segments libjpeg reads."""
+  pos, wh, progressive, scans, cost = 2, None, False, 0, 0
   for _ in range(1 << 16):
-    pos = _FF_RUN.match(data, pos).end() - 1 if data[pos:pos + 2] == b'\xff\xff' else pos  # fill
-    if pos + 1 >= len(data):
+    found = _MARKER.search(data, pos)
+    if found is None:
       return wh, False
-    if data[pos] != 0xFF or data[pos + 1] == 0x00:   # libjpeg skips them, to read what follows
-      raise _Refused(f'bytes between JPEG segments at offset {pos:,}')
+    pos = found.end() - 2
     kind = data[pos + 1]
+    if kind == 0xD8:
+      raise _Refused(f'a second JPEG start-of-image at offset {pos:,}')
     if kind not in _JPEG_MARKERS:
       raise _Refused(f'the JPEG marker FF {kind:02X} at offset {pos:,}, which libjpeg refuses '
                      'between segments or skips in a scan (reserved, or TEM)')
@@ -75,15 +78,22 @@ def _jpeg_scan(data: bytes):
     if kind in _SOF:
       if wh is not None:                                    # libjpeg refuses a second frame
         raise _Refused('a second JPEG frame')
+      if length < 8:
+        raise _Refused(f'a JPEG frame header of length {length} at offset {pos:,}')
       wh = (int.from_bytes(data[pos + 7:pos + 9], 'big'),
             int.from_bytes(data[pos + 5:pos + 7], 'big'))
-    if kind == 0xDA:   # a scan: its components Ns and spectral band Ss..Se
-      ns = data[pos + 4]
-      ss, se = data[pos + 5 + 2 * ns:pos + 7 + 2 * ns].ljust(2, b'\x00')
-      scans, cost = scans + 1, cost + ns * (max(se, ss) - ss + 1)
-      if scans > MAX_JPEG_SCANS or cost > MAX_JPEG_SCAN_COST:   # each a pass over every block
-        raise _Refused(f'JPEG scans over {MAX_JPEG_SCANS} or costing over {MAX_JPEG_SCAN_COST} '
-                       'coefficient passes')
+      progressive = kind in (0xC2, 0xC6, 0xCA, 0xCE)
+    if kind == 0xDA:   # a scan: Ns components, spectral band Ss..Se (all 64 if sequential)
+      ns = data[pos + 4] if length >= 3 else 0
+      if not 1 <= ns <= 4 or length != 6 + 2 * ns:   # as libjpeg's get_sos
+        raise _Refused(f'a JPEG scan header of length {length} for {ns} components')
+      ss, se = data[pos + 5 + 2 * ns], data[pos + 6 + 2 * ns]
+      scans, cost = scans + 1, cost + ns * (max(se, ss) - ss + 1 if progressive else 64)
+      if scans > MAX_JPEG_SCANS:                            # each a pass over every block
+        raise _Refused(f'more than {MAX_JPEG_SCANS} JPEG scans')
+      if cost > MAX_JPEG_SCAN_COST:
+        raise _Refused(f'JPEG scans costing more than {MAX_JPEG_SCAN_COST} coefficient passes '
+                       '(components x spectral band, summed)')
     pos += 2 + length
     if kind == 0xDA:                                        # find the scan's next marker
       marker = _NEXT_MARKER.search(data, pos)   # not a stuffed FF 00, a restart or a fill
@@ -203,9 +213,11 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
         raise ValueError(f'image {name!r}: not a format this reader takes ({IMAGE_FORMATS})')
   except _Refused as e:
     raise ValueError(f'image {name!r}: refused header ({e})') from None
+  if wh is None and not ended:
+    raise ValueError(f'image {name!r} is truncated (it ends before its image size)')
   if wh is None or min(wh) < 1:
-    raise ValueError(f'image {name!r}: broken header (no image size, or a PNM comment that '
-                     'could end at a CR)')
+    raise ValueError(f'image {name!r}: broken header (no image size, a side of 0, or a PNM '
+                     'comment that could end at a CR)')
   if wh[0] * wh[1] > MAX_IMAGE_PIXELS:
     raise ValueError(f'image {name!r} is {wh[0]} x {wh[1]} pixels, over the limit of '
                      f'{MAX_IMAGE_PIXELS:,} (resize it first)')

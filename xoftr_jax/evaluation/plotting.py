@@ -38,8 +38,6 @@ def draw_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
                                 alpha=1.0, legend=False, order='bgr')
 
 
-
-
 def save_homography_figure(path, sample, h_gt: np.ndarray, method: str,
                            thr: float) -> None:
   """Picture of a `homography_benchmark.Sample`: all matches, green = within `thr` px."""
