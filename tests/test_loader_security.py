@@ -892,6 +892,7 @@ def test_cli_refuses_hostile_weights_in_one_line(tmp_path, images, capsys):
     (['--output', '{tmp}/' + 'm' * 256 + '.npz'], 'a name over 255 bytes'),   # before the work
     (['--output', '{deep}/a.npz'], 'or a path over 4,095'),   # its temporary name would not fit
     (['--config', '{tmp}/cfg.py', '--output', '{tmp}/cfg.py'], 'is an input file'),   # the config too
+    (['--config', '{tmp}/cfg.py:variant', '--output', '{tmp}/cfg.py'], 'is an input file'),
     (['--config', 'xoftr_small', '--output', '{configs}/xoftr_small.py'], 'is an input file|is in'),
     (['--output', '{shipped}'], 'is in the installed xoftr-jax package'),   # the default weights
     (['--weights', '{image}', '--output', '{shipped}'], 'is in the installed'),   # not read, kept

@@ -172,7 +172,8 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
   than `MAX_IMAGE_PIXELS` pixels, or a PNG / JPEG is cut short (its chunks / marker
   segments and scans, walked as a decoder does, end before IEND / the end-of-image marker),
   or the walk finds what a decoder would read otherwise or pay for beyond the file's size
-  (`_Refused`: bytes between JPEG segments, a second frame, too many scans or compressed PNG
+  (`_Refused`: JPEG marker codes libjpeg refuses or skips, a second frame or start-of-image,
+  short frame or scan headers, scans past their count or cost, too many compressed PNG
   chunks, TIFF size tags twice, huge tiles, more than 4 samples a pixel)."""
   name = os.fspath(path)
   if not os.path.isfile(name):
