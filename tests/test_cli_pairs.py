@@ -136,11 +136,20 @@ def test_help_shows_the_stored_defaults_and_version(capsys):
   assert capsys.readouterr().out.strip() == f"xoftr-jax {__import__('xoftr_jax').__version__}"
 
 
-def test_the_command_line_imports_no_jax_until_it_matches():
-  code = ('import sys, xoftr_jax.cli as c; p = c.build_parser(); '
+def test_the_command_line_imports_no_jax_until_it_matches(tmp_path):
+  """Neither the parser nor a usage error (here a pairs file naming a missing image, whose
+  name the message shows cut and escaped) imports JAX: errors come back at once."""
+  pairs = tmp_path / 'pairs.txt'
+  pairs.write_text('missing\x1b[2J.png ' + 'x' * 5000 + '.png\n')
+  code = ('import sys, xoftr_jax.cli as c; p = c.build_parser()\n'
+          'try:\n  c.read_pairs(sys.argv[1])\nexcept c.UsageError as e:\n  print(e)\n'
           "print(sorted(m for m in ('jax', 'flax', 'grain', 'orbax', 'h5py', 'tqdm') if m in sys.modules))")
-  out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
-  assert out.stdout.strip() == '[]'
+  out = subprocess.run([sys.executable, '-c', code, str(pairs)], capture_output=True, text=True,
+                       check=True)
+  message, modules = out.stdout.strip().splitlines()
+  assert 'line 1' in message and '\\x1b' in message and '\x1b' not in message
+  assert len(message) < 500
+  assert modules == '[]'
 
 
 def test_inference_imports_nothing_of_the_train_extra():

@@ -148,9 +148,8 @@ def shown(value, width: int = 200) -> str:
   megabytes long); a number or a tuple of a few numbers as it is; anything else by its type
   and length (the repr of a pickled list of 40,000 references to one 1-MB string is 40 GB)."""
   if type(value) is str:
-    text = value[:width]
-    text = text if text.isprintable() else repr(text)
-  elif value is None or type(value) in (bool, int, float) or (
+    return files.shown_text(value, width)
+  if value is None or type(value) in (bool, int, float) or (
       type(value) in (tuple, list) and len(value) <= _MAX_NDIM
       and all(type(v) in (bool, int, float) for v in value)):
     text = repr(value)

@@ -73,8 +73,7 @@ def check_output(flag: str, path: str, inputs=()) -> pathlib.Path:
   longest = files.longest_name_bytes(out.name)   # the name, or the temporary one written first
   if (len(os.fsencode(out.name)) > MAX_NAME_BYTES
       or len(os.fsencode(os.path.abspath(out.parent))) + 1 + longest >= MAX_PATH_BYTES):
-    from xoftr_jax import checkpoint  # pylint: disable=import-outside-toplevel
-    raise UsageError(f'{flag} {checkpoint.shown(path, 300)}: a name over {MAX_NAME_BYTES} bytes '
+    raise UsageError(f'{flag} {files.shown_text(path, 300)}: a name over {MAX_NAME_BYTES} bytes '
                      f'or a path over {MAX_PATH_BYTES - 1:,}')
   if out.is_dir():
     raise UsageError(f'{flag} {path}: is a directory; give a file name')
@@ -202,8 +201,7 @@ def read_pairs(path: str) -> list[tuple[str, str]]:
                          f'{MAX_PAIRS_PATH_CHARS:,} characters (split the file)')
       for image in pair:
         if not pathlib.Path(image).is_file():
-          from xoftr_jax import checkpoint  # pylint: disable=import-outside-toplevel
-          raise UsageError(f'--pairs {path}, line {n}: {checkpoint.shown(image, 300)} does not '
+          raise UsageError(f'--pairs {path}, line {n}: {files.shown_text(image, 300)} does not '
                            'exist or is not a file')
       if len(pairs) == MAX_PAIRS:
         raise UsageError(f'--pairs {path}, line {n}: more than {MAX_PAIRS:,} pairs (split the '

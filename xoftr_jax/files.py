@@ -1,8 +1,9 @@
-"""Files written whole, then renamed into place.
+"""Files written whole, then renamed into place; names shown in messages.
 
 An interrupted write leaves the old file (or none), never a part of one, and the
 name given gets a new file: a hard link of an input (the shipped weights, a
 config) is never written through, as `cv2.imwrite` or `open(path, 'wb')` would.
+This module imports no JAX, so the CLI's usage errors stay fast.
 """
 from __future__ import annotations
 
@@ -10,6 +11,14 @@ import os
 import pathlib
 import tempfile
 from typing import BinaryIO, Callable
+
+
+def shown_text(text: str, width: int = 200) -> str:
+  """`text` (a name from a file or a command line) for a one-line message: cut to `width`
+  characters, escaped if not printable (it may hold terminal escapes or be megabytes long)."""
+  text = text[:width]
+  text = text if text.isprintable() else repr(text)
+  return text if len(text) <= width else text[:width] + '...'
 
 
 def temporary_prefix(name: str) -> str:
