@@ -269,11 +269,12 @@ def test_tiff_tiles_and_jpeg_scans_are_bounded(tmp_path):
   (tmp_path / 'scans.jpg').write_bytes(data[:sos] + data[sos:end] * 300 + b'\xff\xd9')
   with pytest.raises(ValueError, match='scans.jpg.: refused header .JPEG scans costing more'):
     io.check_image_file(tmp_path / 'scans.jpg')
-  # Each scan costs its components x its band: 16 full gray scans are 16 x 64 = 1024 coefficient
-  # passes, the limit (255 refinement scans of 63 coefficients took 16 s at 8192^2).
-  (tmp_path / 'cost.jpg').write_bytes(data[:sos] + data[sos:end] * 16 + b'\xff\xd9')
+  # Each scan costs its components x (its band + 8): 14 full gray scans are 14 x 72 = 1008
+  # coefficient passes, under the limit of 1024, 15 over it (255 refinement scans of 63
+  # coefficients took 16 s at 8192^2, 255 DC refinements of 4 components 6.4 s).
+  (tmp_path / 'cost.jpg').write_bytes(data[:sos] + data[sos:end] * 14 + b'\xff\xd9')
   assert io.check_image_file(tmp_path / 'cost.jpg') == (16, 16)
-  (tmp_path / 'cost.jpg').write_bytes(data[:sos] + data[sos:end] * 17 + b'\xff\xd9')
+  (tmp_path / 'cost.jpg').write_bytes(data[:sos] + data[sos:end] * 15 + b'\xff\xd9')
   with pytest.raises(ValueError, match='costing more than 1024 coefficient passes'):
     io.check_image_file(tmp_path / 'cost.jpg')
   progressive = cv2.imencode('.jpg', np.zeros((64, 48, 3), np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
@@ -355,3 +356,92 @@ def test_jpeg_scan_data_is_searched_not_stepped(tmp_path):
   (tmp_path / 'cut.jpg').write_bytes(data[:end] + b'\xff\x00' * 500_000)
   with pytest.raises(ValueError, match="cut.jpg' is truncated"):
     io.check_image_file(tmp_path / 'cut.jpg')
+
+
+def test_jpeg_walk_holds_a_window_not_the_file(tmp_path, monkeypatch):
+  """The walk reads through a 1-MiB window (a sparse 1-GiB JPEG, 8 KB on disk, took 1.09 GB
+  when read whole), and gives the same answers whatever the window: markers split across
+  windows, stuffing, restarts and fill bytes included."""
+  import tracemalloc
+  data = cv2.imencode('.jpg', np.zeros((8, 8), np.uint8))[1].tobytes()
+  end = data.rindex(b'\xff\xd9')
+  with open(tmp_path / 'sparse.jpg', 'wb') as f:
+    f.write(data[:end])
+    f.seek(64 << 20)   # 64 MiB of zeros in the scan, a hole on disk
+    f.write(b'\xff\xd9')
+  tracemalloc.start()
+  assert io.check_image_file(tmp_path / 'sparse.jpg') == (8, 8)
+  peak = tracemalloc.get_traced_memory()[1]
+  tracemalloc.stop()
+  assert peak < 4 << 20, peak
+  image = np.random.default_rng(3).integers(0, 256, (40, 56, 3), np.uint8)
+  cases = {
+      'rst.jpg': cv2.imencode('.jpg', image, [cv2.IMWRITE_JPEG_RST_INTERVAL, 1])[1].tobytes(),
+      'prog.jpg': cv2.imencode('.jpg', image, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes(),
+  }
+  dqt = data.index(b'\xff\xdb')
+  cases['fill.jpg'] = data[:dqt] + b'\x12\xff\x00' + b'\xff' * 9 + data[dqt:]
+  cases['cut.jpg'] = data[:end] + b'\xff'
+  cases['second.jpg'] = data[:2] + b'\xff\xff\xff\xd8' + data[2:]
+  expected = {}
+  for name, content in cases.items():
+    (tmp_path / name).write_bytes(content)
+    try:
+      expected[name] = io.check_image_file(tmp_path / name)
+    except ValueError as e:
+      expected[name] = str(e)
+  assert expected['rst.jpg'] == expected['prog.jpg'] == (56, 40)
+  assert expected['fill.jpg'] == (8, 8) and 'truncated' in expected['cut.jpg']
+  assert 'second JPEG start-of-image' in expected['second.jpg']
+  for window in (2, 3, 5, 64):
+    monkeypatch.setattr(io, '_WINDOW_BYTES', window)
+    for name in cases:
+      try:
+        got = io.check_image_file(tmp_path / name)
+      except ValueError as e:
+        got = str(e)
+      assert got == expected[name], (window, name)
+
+
+def _tiff(entries, order='<'):
+  """A TIFF header: one directory of (tag, type, count, value) entries, then 64 bytes."""
+  body = b''.join(struct.pack(order + 'HHII', *e) if e[1] == 4 or e[2] != 1
+                  else struct.pack(order + 'HHIHH', *e, 0) for e in entries)
+  return ((b'II*\x00' if order == '<' else b'MM\x00*') + struct.pack(order + 'IH', 8, len(entries))
+          + body + bytes(4) + bytes(64))
+
+
+def test_tiff_compression_and_decoded_bytes_are_bounded(tmp_path):
+  """A JPEG TIFF's strips are JPEG streams the walk does not see (98 refinement scans in a
+  13-KB strip took 7.4 s), so only none / LZW / deflate / PackBits are read; and a 4-KB
+  float64 TIFF (or a colour PFM) at the pixel limit decodes to more than 16-bit RGB would."""
+  image = np.random.default_rng(4).integers(0, 256, (24, 32), np.uint8)
+  for code in (1, 5, 8, 32773):
+    ok, data = cv2.imencode('.tiff', image, [cv2.IMWRITE_TIFF_COMPRESSION, code])
+    (tmp_path / f'c{code}.tif').write_bytes(data.tobytes())
+    assert io.check_image_file(tmp_path / f'c{code}.tif') == (32, 24)
+    np.testing.assert_array_equal(io.read_image(tmp_path / f'c{code}.tif'), image)
+  size = [(256, 3, 1, 8192), (257, 3, 1, 8192)]
+  for compression in (6, 7, 34712, 50001):
+    (tmp_path / 'j.tif').write_bytes(_tiff(size + [(259, 3, 1, compression)]))
+    with pytest.raises(ValueError, match=f'refused header .TIFF compression {compression} '):
+      io.check_image_file(tmp_path / 'j.tif')
+  (tmp_path / 'f64.tif').write_bytes(_tiff(size + [(258, 3, 1, 64)], '>'))
+  with pytest.raises(ValueError, match='8192 x 8192 pixels of 8 bytes, over the limit'):
+    io.check_image_file(tmp_path / 'f64.tif')
+  (tmp_path / 'f64.tif').write_bytes(_tiff([(256, 3, 1, 4096), (257, 3, 1, 4096),
+                                            (258, 3, 1, 64)]))
+  assert io.check_image_file(tmp_path / 'f64.tif') == (4096, 4096)
+  # Four 16-bit samples: their BitsPerSample values are stored apart (after the directory).
+  rgba = size + [(277, 3, 1, 4), (258, 3, 4, 8 + 2 + 12 * 4 + 4)]
+  data = bytearray(_tiff(rgba))
+  at = 8 + 2 + 12 * 4 + 4
+  data[at:at + 8] = struct.pack('<4H', 16, 16, 16, 16)
+  (tmp_path / 'rgba.tif').write_bytes(bytes(data))
+  with pytest.raises(ValueError, match='pixels of 8 bytes'):
+    io.check_image_file(tmp_path / 'rgba.tif')
+  (tmp_path / 'big.pfm').write_bytes(b'PF\n8192 8192\n-1.0\n' + bytes(64))
+  with pytest.raises(ValueError, match='pixels of 12 bytes'):
+    io.check_image_file(tmp_path / 'big.pfm')
+  (tmp_path / 'gray.pfm').write_bytes(b'Pf\n8192 8192\n-1.0\n' + bytes(64))
+  assert io.check_image_file(tmp_path / 'gray.pfm') == (8192, 8192)

@@ -923,6 +923,59 @@ def test_cli_bad_flags_and_outputs_before_any_work(tmp_path, images, capsys, mon
   assert re.search(match if '|' in match else re.escape(match), err), err
 
 
+def test_outputs_never_replace_the_installed_files(tmp_path):
+  """pip's files for xoftr-jax outside its directories (the console script, an editable
+  install's .pth and finder, which every Python start reads, the metadata) are refused too:
+  an --output over the finder broke `import xoftr_jax`."""
+  import importlib.metadata  # pylint: disable=import-outside-toplevel
+  installed = [pathlib.Path(f.locate()) for d in importlib.metadata.distributions(name='xoftr-jax')
+               for f in d.files or ()]
+  outside = [f for f in installed if f.is_file() and not cli.in_package(f.parent)]
+  if not outside:
+    pytest.skip('xoftr-jax is not installed (run from a source tree): no installed files')
+  for f in outside:
+    with pytest.raises(cli.UsageError, match='is in the installed xoftr-jax package'):
+      cli.check_output('--output', str(f))
+  assert cli.check_output('--output', str(tmp_path / 'm.npz')) == tmp_path / 'm.npz'
+
+
+def test_plot_size_is_checked_before_any_work(tmp_path, capsys, monkeypatch):
+  """Two 8200-pixel-wide images make a picture WebP cannot hold: refused before the weights
+  load (it failed after the work, with --output already written); PNG takes it."""
+  from xoftr_jax import api  # pylint: disable=import-outside-toplevel
+  wide = np.random.default_rng(5).integers(0, 256, (16, 8200), np.uint8)
+  for name in ('a.png', 'b.png'):
+    cv2.imwrite(str(tmp_path / name), wide)
+  images = [str(tmp_path / 'a.png'), str(tmp_path / 'b.png')]
+  monkeypatch.setattr(api.Matcher, 'from_checkpoint',
+                      classmethod(lambda *a, **k: pytest.fail('weights loaded before the check')))
+  assert cli.main(['match', *images, '--output', str(tmp_path / 'm.npz'),
+                   '--plot', str(tmp_path / 'm.webp')]) == 2
+  err = capsys.readouterr().err
+  assert err.count('\n') == 1 and '16410 x ' in err and 'holds at most 16383' in err, err
+  assert not (tmp_path / 'm.npz').exists()
+  cli._check_picture(cli.build_parser().parse_args(['match', *images, '--plot', 'm.png']))
+
+
+def test_match_decodes_each_image_once(tmp_path, images, monkeypatch, capsys):
+  """The picture and the matcher share one decode (each image was read twice)."""
+  from xoftr_jax import api  # pylint: disable=import-outside-toplevel
+  reads, seen = [], []
+  real = api.io.read_gray_unit
+  monkeypatch.setattr(api.io, 'read_gray_unit', lambda *a, **k: reads.append(a[0]) or real(*a, **k))
+
+  class Matcher:
+    def match(self, image0, image1):
+      seen.extend((image0, image1))
+      return {'keypoints0': np.zeros((0, 2), np.float32), 'keypoints1': np.zeros((0, 2), np.float32),
+              'confidence': np.zeros(0, np.float32)}
+
+  monkeypatch.setattr(api.Matcher, 'from_checkpoint', classmethod(lambda *a, **k: Matcher()))
+  assert cli.main(['match', *images, '--plot', str(tmp_path / 'm.png')]) == 0
+  assert len(reads) == 2 and all(isinstance(x, np.ndarray) for x in seen)
+  assert (tmp_path / 'm.png').is_file()
+
+
 def test_same_file_is_one_notion_for_existing_and_unwritten_paths(tmp_path):
   """Outputs are compared with inputs (and with each other) one way: the same (device, inode)
   when both exist (hard and symbolic links), the same resolved path when one is not written."""

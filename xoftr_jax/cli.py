@@ -87,8 +87,8 @@ def check_output(flag: str, path: str, inputs=()) -> pathlib.Path:
   if any(other and same_file(out, other) for other in inputs):
     raise UsageError(f'{flag} {path}: is an input file; give another name')
   if in_package(out):
-    raise UsageError(f'{flag} {path}: is in the installed xoftr-jax package (its code, configs '
-                     'or shipped weights); give another place')
+    raise UsageError(f'{flag} {path}: is in the installed xoftr-jax package (its code, configs, '
+                     'shipped weights or installed files); give another place')
   return out
 
 
@@ -102,15 +102,29 @@ def _package_dirs() -> list[str]:
   return dirs
 
 
+def _installed_files() -> set:
+  """(device, inode) of the files installed for xoftr-jax outside its directories (every
+  distribution of that name: the console script, an editable install's .pth and finder,
+  which every Python start reads, the metadata)."""
+  import importlib.metadata  # pylint: disable=import-outside-toplevel
+  ids = set()
+  for dist in importlib.metadata.distributions(name='xoftr-jax'):
+    ids.update(_file_id(f.locate()) for f in dist.files or ())
+  return ids - {None}
+
+
 def in_package(path) -> bool:
   """Whether `path` lies in the package (every run reads its configs, xoftr_default.py the
-  base of the others, and may read its shipped weights): a directory of it, compared by
-  (device, inode) with links resolved (so case variants on a case-insensitive disk too), is
-  `path` or above it. A hard link of a package file elsewhere is not; outputs are written to
-  a new file and renamed (`files.write_atomic`), so it is never written through."""
+  base of the others, and may read its shipped weights) or is one of its installed files:
+  a directory of it, compared by (device, inode) with links resolved (so case variants on a
+  case-insensitive disk too), is `path` or above it, or `path` is an `_installed_files`
+  file. A hard link of a package file elsewhere is not; outputs are written to a new file
+  and renamed (`files.write_atomic`), so it is never written through."""
   ids = {_file_id(d) for d in _package_dirs()} - {None}
   resolved = pathlib.Path(os.path.realpath(path))
-  return any(_file_id(d) in ids for d in (resolved, *resolved.parents))
+  if any(_file_id(d) in ids for d in (resolved, *resolved.parents)):
+    return True
+  return _file_id(resolved) in _installed_files()
 
 
 def _file_id(path):
@@ -279,8 +293,26 @@ def _check_paths(args) -> None:
     check_output('--plot', args.plot, inputs)
     if not cv2.haveImageWriter(args.plot):
       raise UsageError(f'--plot {args.plot}: not a picture format OpenCV writes (use .png or .jpg)')
+    _check_picture(args)
   if args.output is not None and args.plot is not None and same_file(args.output, args.plot):
     raise UsageError('--output and --plot name the same file')
+
+
+def _check_picture(args) -> None:
+  """--plot's format can hold the picture of the images' sizes (headers only; the demo
+  pair is its --image twice)."""
+  from xoftr_jax import visualize  # pylint: disable=import-outside-toplevel
+  from xoftr_jax.data import io  # pylint: disable=import-outside-toplevel
+  if args.command == 'match':
+    names = (args.image0, args.image1)
+  else:
+    from xoftr_jax import demo  # pylint: disable=import-outside-toplevel
+    names = (args.image or demo.example_photo_path(),) * 2
+  sizes = [io.check_image_file(n) for n in names]   # a refused image is named as itself
+  try:
+    visualize.check_picture_size(args.plot, *sizes)
+  except ValueError as e:
+    raise UsageError(f'--plot {args.plot}: {e}') from None
 
 
 def _matcher(args):
@@ -372,9 +404,9 @@ def _match(args) -> None:
     _match_pairs(args, matcher)
     return
   from xoftr_jax import api  # pylint: disable=import-outside-toplevel
-  image0, image1 = api.load_image(args.image0), api.load_image(args.image1)
+  image0, image1 = api.load_image(args.image0), api.load_image(args.image1)   # decoded once
   t0 = time.perf_counter()
-  result = matcher.match(args.image0, args.image1)
+  result = matcher.match(image0, image1)
   _report(args, result, time.perf_counter() - t0, image0, image1)
 
 

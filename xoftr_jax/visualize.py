@@ -19,6 +19,26 @@ GREEN, RED = (40, 200, 40), (230, 40, 40)  # RGB: inlier / outlier
 ORDERS = ('rgb', 'bgr')
 _BAND = 40                                 # the legend band's grey level
 _BAR_WIDTH = 120                           # the confidence colour bar, pixels
+# The longest side OpenCV's encoders write, by extension (others: 2^31 or more).
+MAX_PICTURE_SIDE = {'.webp': 16383, '.jpg': 65500, '.jpeg': 65500, '.jpe': 65500}
+
+
+def picture_size(size0, size1, rows: int) -> tuple[int, int]:
+  """(width, height) of `draw_matches`' picture of images of (w, h) `size0` and `size1`
+  under a band of `rows` text rows (none: no band)."""
+  top = LINE_HEIGHT * rows + 6 if rows else 0
+  return size0[0] + GAP + size1[0], top + max(size0[1], size1[1])
+
+
+def check_picture_size(path, size0, size1, rows: int = 4) -> None:
+  """ValueError if `path`'s encoder cannot write the picture of `picture_size` (checked
+  before the work that the picture shows: two 8200-pixel-wide images are over WebP's)."""
+  suffix = pathlib.Path(path).suffix.lower()
+  limit = MAX_PICTURE_SIDE.get(suffix)
+  w, h = picture_size(size0, size1, rows)
+  if limit is not None and max(w, h) > limit:
+    raise ValueError(f'the picture would be {w} x {h} pixels; {suffix} holds at most {limit} '
+                     'a side (use .png)')
 
 
 def _to_rgb(image: np.ndarray) -> np.ndarray:
@@ -157,11 +177,11 @@ def draw_matches(image0: np.ndarray, image1: np.ndarray, keypoints0: np.ndarray,
     if max_lines is None and top_n is not None and len(chosen) < len(np.concatenate(groups)):
       counts += ' (the most confident)'
     lines.append(counts)
-  key_row = 1 if key else 0
-  top = LINE_HEIGHT * (len(lines) + key_row) + 6 if (lines or key) else 0
+  rows = len(lines) + (1 if key else 0)
+  top = LINE_HEIGHT * rows + 6 if rows else 0
   ha, wa = a.shape[:2]
   hb, wb = b.shape[:2]
-  height, width = top + max(ha, hb), wa + GAP + wb
+  width, height = picture_size((wa, ha), (wb, hb), rows)
   canvas = np.full((height, width, 3), 255, np.uint8)
   canvas[:top] = _BAND
   canvas[top:top + ha, :wa] = a

@@ -18,6 +18,9 @@ import numpy as np
 # Image files are checked before OpenCV decodes them (`check_image_file`): a 1-MB PNG may
 # declare 30000 x 30000 pixels, and a truncated JPEG decodes to grey with a warning only.
 MAX_IMAGE_PIXELS = 1 << 26   # 67 M pixels (e.g. 8192 x 8192): 400 MB as 16-bit RGB
+# What OpenCV decodes before converting to gray: 16-bit RGB at the pixel limit. Only TIFF
+# (float64, 4 x 16-bit, 4 x float32) and colour PFM (3 x float32) can declare more a pixel.
+MAX_DECODED_BYTES = 6 * MAX_IMAGE_PIXELS
 IMAGE_FORMATS = 'PNG, JPEG, TIFF, BMP, WebP, PNM/PFM'
 _HEAD_BYTES = 1 << 16
 
@@ -34,20 +37,58 @@ _SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # start-of-frame mark
 _JPEG_MARKERS = frozenset([*range(0xC0, 0xD8), 0xD9, 0xDA, 0xDB, 0xDC, 0xDD, *range(0xE0, 0xF0),
                            0xFE])
 _MARKER = re.compile(rb'\xff+[^\x00\xff]')   # libjpeg's next_marker: garbage, FF 00, fills skipped
-_NEXT_MARKER = re.compile(rb'\xff(?![\x00\xd0-\xd7\xff])')
+_NEXT_MARKER = re.compile(rb'\xff[^\x00\xd0-\xd7\xff]')   # in a scan: not FF 00, a restart, a fill
 MAX_JPEG_SCANS = 256          # a progressive JPEG has ~10; each costs a pass over the image
-# Each scan costs libjpeg its components x its spectral band (Se - Ss + 1) per block, even
-# when its data is a few EOB codes: 255 refinement scans of 63 coefficients in a 33-KB file
-# took 16 s at 8192^2. A baseline colour JPEG costs 192, libjpeg's progressive script 447.
+# Each scan costs libjpeg, per block, its components x (its spectral band Se - Ss + 1, plus
+# the pass itself, about 8 coefficients' worth), even when its data is a few EOB codes: 255
+# refinement scans of 63 coefficients in a 33-KB file took 16 s at 8192^2, 255 DC refinement
+# scans of 4 components in 4 KB 6.4 s. A baseline colour JPEG costs 216, libjpeg's
+# progressive script 559.
 MAX_JPEG_SCAN_COST = 1024
+_JPEG_PASS_COST = 8
 MAX_IMAGE_FILE_BYTES = 1 << 30
+_WINDOW_BYTES = 1 << 20
 # libpng inflates every zTXt / iTXt / iCCP chunk (up to ~8 MB each, from ~8 KB): 1000 of them
 # in a 64 x 64 PNG took 46 s. A real PNG has one profile and a few text chunks.
 _PNG_COMPRESSED = frozenset((b'zTXt', b'iTXt', b'iCCP'))
 MAX_PNG_COMPRESSED_CHUNKS = 16
 
 
-def _jpeg_scan(data: bytes):
+class _FileWindow:
+  """A file's bytes read through one window of `_WINDOW_BYTES`: a walk over a 1-GiB file
+  (8 KB on disk when sparse) holds 1 MiB, not the file."""
+
+  def __init__(self, f, size: int):
+    self.f, self.size, self.start, self.data = f, size, 0, b''
+
+  def _load(self, pos: int, n: int = 0) -> None:
+    self.f.seek(pos)
+    self.start, self.data = pos, self.f.read(max(n, _WINDOW_BYTES))
+
+  def read(self, pos: int, n: int) -> bytes:
+    """Bytes [pos, pos + n) (fewer at the end of the file)."""
+    if not self.start <= pos <= pos + n <= self.start + len(self.data):
+      self._load(pos, n)
+    return self.data[pos - self.start:pos - self.start + n]
+
+  def search(self, pattern: re.Pattern, pos: int):
+    """(start, end) in the file of the first match of `pattern` at or after `pos`, or None.
+    Windows overlap by one byte, which suffices for the two-byte markers searched (only the
+    end of `_MARKER`'s run of FF is used)."""
+    if not self.start <= pos < self.start + len(self.data):
+      self._load(pos)
+    while len(self.data) > 1:   # (a file cut while read ends the search too)
+      found = pattern.search(self.data, pos - self.start)
+      if found is not None:
+        return found.start() + self.start, found.end() + self.start
+      if self.start + len(self.data) >= self.size:
+        return None
+      pos = self.start + len(self.data) - 1
+      self._load(pos)
+    return None
+
+
+def _jpeg_scan(data: _FileWindow):
   """((w, h) of the frame or None, whether the end-of-image marker is reached), walking the
   marker segments by their lengths and the entropy-coded data after each scan to its next
   marker, as a decoder does: an FF D9 inside a comment or thumbnail does not count. Bytes
@@ -55,11 +96,12 @@ def _jpeg_scan(data: bytes):
   so the walk reads the segments libjpeg reads."""
   pos, wh, progressive, scans, cost = 2, None, False, 0, 0
   for _ in range(1 << 16):
-    found = _MARKER.search(data, pos)
+    found = data.search(_MARKER, pos)
     if found is None:
       return wh, False
-    pos = found.end() - 2
-    kind = data[pos + 1]
+    pos = found[1] - 2
+    head = data.read(pos, 4)
+    kind = head[1]
     if kind == 0xD8:
       raise _Refused(f'a second JPEG start-of-image at offset {pos:,}')
     if kind not in _JPEG_MARKERS:
@@ -70,8 +112,8 @@ def _jpeg_scan(data: bytes):
     if 0xD0 <= kind <= 0xD7:
       pos += 2
       continue
-    length = int.from_bytes(data[pos + 2:pos + 4], 'big')
-    if pos + 4 > len(data) or pos + 2 + length > len(data):
+    length = int.from_bytes(head[2:4], 'big')
+    if pos + 4 > data.size or pos + 2 + length > data.size:
       return wh, False
     if length < 2:
       raise _Refused(f'a JPEG segment of length {length} at offset {pos:,}')
@@ -80,26 +122,28 @@ def _jpeg_scan(data: bytes):
         raise _Refused('a second JPEG frame')
       if length < 8:
         raise _Refused(f'a JPEG frame header of length {length} at offset {pos:,}')
-      wh = (int.from_bytes(data[pos + 7:pos + 9], 'big'),
-            int.from_bytes(data[pos + 5:pos + 7], 'big'))
+      frame = data.read(pos, 9)
+      wh = int.from_bytes(frame[7:9], 'big'), int.from_bytes(frame[5:7], 'big')
       progressive = kind in (0xC2, 0xC6, 0xCA, 0xCE)
     if kind == 0xDA:   # a scan: Ns components, spectral band Ss..Se (all 64 if sequential)
-      ns = data[pos + 4] if length >= 3 else 0
+      scan = data.read(pos, 2 + min(length, 14))
+      ns = scan[4] if length >= 3 else 0
       if not 1 <= ns <= 4 or length != 6 + 2 * ns:   # as libjpeg's get_sos
         raise _Refused(f'a JPEG scan header of length {length} for {ns} components')
-      ss, se = data[pos + 5 + 2 * ns], data[pos + 6 + 2 * ns]
-      scans, cost = scans + 1, cost + ns * (max(se, ss) - ss + 1 if progressive else 64)
+      ss, se = scan[5 + 2 * ns], scan[6 + 2 * ns]
+      band = max(se, ss) - ss + 1 if progressive else 64
+      scans, cost = scans + 1, cost + ns * (band + _JPEG_PASS_COST)
       if scans > MAX_JPEG_SCANS:                            # each a pass over every block
         raise _Refused(f'more than {MAX_JPEG_SCANS} JPEG scans')
       if cost > MAX_JPEG_SCAN_COST:
         raise _Refused(f'JPEG scans costing more than {MAX_JPEG_SCAN_COST} coefficient passes '
-                       '(components x spectral band, summed)')
+                       f'(components x (spectral band + {_JPEG_PASS_COST}), summed)')
     pos += 2 + length
     if kind == 0xDA:                                        # find the scan's next marker
-      marker = _NEXT_MARKER.search(data, pos)   # not a stuffed FF 00, a restart or a fill
+      marker = data.search(_NEXT_MARKER, pos)
       if marker is None:
         return wh, False
-      pos = marker.start()
+      pos = marker[0]
   raise _Refused('more than 65,536 JPEG segments')
 
 
@@ -126,10 +170,17 @@ def _png_ends(f, size: int) -> bool:
   raise _Refused('more than 2^20 PNG chunks')
 
 
+# The TIFF compressions read: none, LZW, deflate (two codes), PackBits. Each strip of a JPEG
+# TIFF (6, 7) is a JPEG stream of its own that the walk does not see (98 refinement scans a
+# strip: 7.4 s for a 13-KB file); the others are rare in thermal or visible data.
+_TIFF_COMPRESSIONS = {1: 'none', 5: 'LZW', 8: 'deflate', 32946: 'deflate', 32773: 'PackBits'}
+
+
 def _tiff_size(f, head: bytes):
-  """(w, h) of the first image of a TIFF, None if a size tag is missing; refused if one is
-  given twice (libtiff keeps the first, a reader of the last would be fooled), with more
-  than 4 samples a pixel, or a tile far larger than the image (libtiff decodes whole tiles)."""
+  """((w, h), bytes a pixel decoded) of the first image of a TIFF, None if a size tag is
+  missing; refused if a tag is given twice (libtiff keeps the first, a reader of the last
+  would be fooled), with more than 4 samples a pixel, a compression not in
+  `_TIFF_COMPRESSIONS`, or a tile far larger than the image (libtiff decodes whole tiles)."""
   order = 'little' if head[:2] == b'II' else 'big'
   f.seek(int.from_bytes(head[4:8], order))
   count = int.from_bytes(f.read(2), order)
@@ -139,19 +190,37 @@ def _tiff_size(f, head: bytes):
     if len(entry) < 12:
       return None
     tag, kind = int.from_bytes(entry[:2], order), int.from_bytes(entry[2:4], order)
-    if tag in (256, 257, 277, 322, 323):   # width, length, samples per pixel, tile width, length
+    # width, length, samples per pixel, tile width, length, compression, bits per sample
+    if tag in (256, 257, 277, 322, 323, 259, 258):
       if tag in found or kind not in (3, 4):
         raise _Refused(f'TIFF tag {tag} given twice or not an integer')
-      found[tag] = int.from_bytes(entry[8:10] if kind == 3 else entry[8:12], order)
+      width = 2 if kind == 3 else 4
+      values = entry[8:8 + width]
+      if tag == 258:   # one value a sample (up to 4), stored apart when over 4 bytes
+        n = min(int.from_bytes(entry[4:8], order), 4)
+        if n * width > 4:
+          here = f.tell()
+          f.seek(int.from_bytes(entry[8:12], order))
+          values = f.read(n * width)
+          f.seek(here)
+        else:
+          values = entry[8:8 + n * width]
+        values = max((values[i:i + width] for i in range(0, len(values) - width + 1, width)),
+                     key=lambda v: int.from_bytes(v, order), default=b'\x08')
+      found[tag] = int.from_bytes(values, order)
   if found.get(277, 1) > 4:
     raise _Refused('more than 4 TIFF samples a pixel')
+  compression = found.get(259, 1)
+  if compression not in _TIFF_COMPRESSIONS:
+    raise _Refused(f'TIFF compression {compression} (read: '
+                   f'{", ".join(sorted(set(_TIFF_COMPRESSIONS.values())))}; convert it to PNG)')
   if 256 not in found or 257 not in found:
     return None
   w, h = found[256], found[257]
   tile = found.get(322, 0) * found.get(323, 0)   # libtiff fills a whole tile, whatever the image
   if (322 in found) != (323 in found) or tile > max(w * h, 1 << 20):
     raise _Refused('a TIFF tile larger than the image')
-  return w, h
+  return (w, h), found.get(277, 1) * -(-max(found.get(258, 1), 1) // 8)
 
 
 def _pnm_size(head: bytes):
@@ -174,7 +243,9 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
   or the walk finds what a decoder would read otherwise or pay for beyond the file's size
   (`_Refused`: JPEG marker codes libjpeg refuses or skips, a second frame or start-of-image,
   short frame or scan headers, scans past their count or cost, too many compressed PNG
-  chunks, TIFF size tags twice, huge tiles, more than 4 samples a pixel)."""
+  chunks, TIFF tags twice, huge tiles, more than 4 samples a pixel, a TIFF compression other
+  than none / LZW / deflate / PackBits), or more than `MAX_DECODED_BYTES` decoded. A JPEG is
+  walked through a 1-MiB window, so memory does not follow the file's size."""
   name = os.fspath(path)
   if not os.path.isfile(name):
     raise FileNotFoundError(f'cannot read image {name!r} (missing or not a file)')
@@ -184,15 +255,14 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
   try:
     with open(name, 'rb') as f:
       head = f.read(_HEAD_BYTES)
-      wh, ended = None, True
+      wh, ended, pixel_bytes = None, True, 1
       if head.startswith(b'\x89PNG\r\n\x1a\n') and head[12:16] == b'IHDR':
         wh = int.from_bytes(head[16:20], 'big'), int.from_bytes(head[20:24], 'big')
         ended = _png_ends(f, size)
       elif head.startswith(b'\xff\xd8'):
-        f.seek(0)
-        wh, ended = _jpeg_scan(f.read())   # the whole file: the decoder reads it all too
+        wh, ended = _jpeg_scan(_FileWindow(f, size))
       elif head[:4] in (b'II*\x00', b'MM\x00*'):
-        wh = _tiff_size(f, head)
+        wh, pixel_bytes = _tiff_size(f, head) or (None, 1)
       elif head[:2] == b'BM' and len(head) >= 26:
         header = int.from_bytes(head[14:18], 'little')
         wh = ((int.from_bytes(head[18:20], 'little'), int.from_bytes(head[20:22], 'little'))
@@ -210,6 +280,7 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
           wh = le(26, 28) & 0x3FFF, le(28, 30) & 0x3FFF
       elif head[:1] == b'P' and head[1:2] in b'123456fF' and len(head) > 2:
         wh = _pnm_size(head)
+        pixel_bytes = 12 if head[1:2] == b'F' else 1   # colour PFM: 3 float32 (at most 6 else)
       else:
         raise ValueError(f'image {name!r}: not a format this reader takes ({IMAGE_FORMATS})')
   except _Refused as e:
@@ -222,6 +293,10 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
   if wh[0] * wh[1] > MAX_IMAGE_PIXELS:
     raise ValueError(f'image {name!r} is {wh[0]} x {wh[1]} pixels, over the limit of '
                      f'{MAX_IMAGE_PIXELS:,} (resize it first)')
+  if wh[0] * wh[1] * pixel_bytes > MAX_DECODED_BYTES:
+    raise ValueError(f'image {name!r} is {wh[0]} x {wh[1]} pixels of {pixel_bytes} bytes, '
+                     f'over the limit of {MAX_DECODED_BYTES:,} bytes decoded (resize it or '
+                     'reduce its depth first)')
   if not ended:
     raise ValueError(f'image {name!r} is truncated (its structure ends before the end '
                      'marker): the file was cut short')
@@ -333,7 +408,8 @@ def read_thermal(path: str | os.PathLike) -> np.ndarray:
   check_image_file(name)   # FileNotFoundError when missing, ValueError when refused
   image = cv2.imread(name, cv2.IMREAD_ANYDEPTH)
   if image is None:
-    raise ValueError(f'image {name!r} could not be read (not an image format OpenCV knows)')
+    raise ValueError(f'image {name!r} could not be decoded by OpenCV (a variant of its format '
+                     'OpenCV does not read, or damaged data)')
   if image.ndim == 3:   # OpenCV builds that keep the channels of some TIFFs
     image = cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2GRAY)
   return image
