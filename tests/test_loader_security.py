@@ -478,6 +478,12 @@ def test_zip_directory_is_walked_before_zipfile_reads_it(tmp_path):
       [('w', op_tensor(op_storage('0', 2), 0, (2,), (1,)))]), {'0': floats(1, 2)})
   path.write_bytes(b'#!prefix\n' + ok.read_bytes())
   np.testing.assert_array_equal(checkpoint.read_torch_state_dict(path)['w'], [1, 2])
+  data = bytearray(ok.read_bytes())   # a directory offset past the directory: every member
+  end = data.rfind(zipfile.stringEndArchive)   # would be read before the file (EINVAL)
+  data[end + 16:end + 20] = struct.pack('<I', 1 << 31)
+  (tmp_path / 'past.ckpt').write_bytes(bytes(data))
+  with pytest.raises(checkpoint.CheckpointError, match='directory offset 2,147,483,648 lies past'):
+    checkpoint.read_torch_state_dict(tmp_path / 'past.ckpt')
 
 
 def test_names_from_the_file_are_shown_escaped_and_short(tmp_path, small):

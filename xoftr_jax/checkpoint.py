@@ -224,6 +224,9 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
     start -= zipfile.sizeEndCentDir64 + zipfile.sizeEndCentDir64Locator
   if start < 0:
     raise CheckpointError(f'{path}: broken zip archive (the directory starts before the file)')
+  if start < end[zipfile._ECD_OFFSET]:   # zipfile would shift every member before the file
+    raise CheckpointError(f'{path}: broken zip archive (the directory offset '
+                          f'{end[zipfile._ECD_OFFSET]:,} lies past where it is, {start:,})')
   try:
     with open(path, 'rb') as f:
       f.seek(start)
