@@ -445,3 +445,39 @@ def test_tiff_compression_and_decoded_bytes_are_bounded(tmp_path):
     io.check_image_file(tmp_path / 'big.pfm')
   (tmp_path / 'gray.pfm').write_bytes(b'Pf\n8192 8192\n-1.0\n' + bytes(64))
   assert io.check_image_file(tmp_path / 'gray.pfm') == (8192, 8192)
+
+
+def test_lying_tiff_tags_long_ff_runs_and_coefficient_memory(tmp_path):
+  """A compression given as three values (stored apart, so its low bytes read as 8, deflate,
+  while libtiff decoded JPEG strips) is refused; a 100,000-FF run ending in 00 is skipped in
+  one pass (the search backtracked over every FF of it: quadratic); a progressive JPEG
+  keeps 2 bytes a coefficient of each component, so 4 of them at 8192^2 are over the
+  decoded-bytes limit, 3 not."""
+  size = [(256, 3, 1, 64), (257, 3, 1, 64)]
+  (tmp_path / 'c3.tif').write_bytes(_tiff(size + [(259, 3, 3, 8)]))
+  with pytest.raises(ValueError, match='TIFF tag 259 with other than one value'):
+    io.check_image_file(tmp_path / 'c3.tif')
+  data = cv2.imencode('.jpg', np.zeros((8, 8), np.uint8))[1].tobytes()
+  dqt = data.index(b'\xff\xdb')
+  assert _checked_bytes(data[:dqt] + b'\xff' * 100_000 + b'\x00' + data[dqt:], tmp_path) == (8, 8)
+
+  def frame(components):
+    sof = bytes([0xFF, 0xC2, 0, 8 + 3 * components, 8, 0x20, 0, 0x20, 0, components])
+    return b'\xff\xd8' + sof + b''.join(bytes([i, 0x11, 0]) for i in range(components)) + b'\xff\xd9'
+  (tmp_path / 'p4.jpg').write_bytes(frame(4))
+  with pytest.raises(ValueError, match='8192 x 8192 pixels of 8 bytes'):
+    io.check_image_file(tmp_path / 'p4.jpg')
+  (tmp_path / 'p3.jpg').write_bytes(frame(3))
+  assert io.check_image_file(tmp_path / 'p3.jpg') == (8192, 8192)
+
+
+def test_normalize_thermal_spans_the_whole_float64_range():
+  """A float64 frame from -1e308 to 1e308 (hi - lo overflows to inf) maps onto [0, 1]: it
+  gave zeros and a NaN, which reached the model."""
+  frame = np.array([[-1e308, 0.0], [1e308, 5e307]])
+  unit = io.normalize_thermal(frame, dtype=np.float32)
+  np.testing.assert_allclose(unit, [[0, 0.5], [1, 0.75]], atol=1e-7)
+  frame16 = np.random.default_rng(6).integers(0, 65536, (16, 16)).astype(np.uint16)
+  lo, hi = float(frame16.min()), float(frame16.max())   # the halves change no bit elsewhere
+  expected = ((frame16.astype(np.float64) - lo) / (hi - lo)).astype(np.float32)
+  np.testing.assert_array_equal(io.normalize_thermal(frame16, dtype=np.float32), expected)

@@ -935,19 +935,20 @@ def test_outputs_never_replace_the_installed_files(tmp_path):
   an --output over the finder broke `import xoftr_jax`."""
   import importlib.metadata  # pylint: disable=import-outside-toplevel
   installed = [pathlib.Path(f.locate()) for d in importlib.metadata.distributions(name='xoftr-jax')
-               for f in d.files or ()]
-  outside = [f for f in installed if f.is_file() and not cli.in_package(f.parent)]
-  if not outside:
+               if d.read_text('RECORD') for f in d.files]   # pip's install (not an egg-info)
+  installed = [f for f in installed if f.is_file()]
+  if not installed:
     pytest.skip('xoftr-jax is not installed (run from a source tree): no installed files')
-  for f in outside:
+  for f in installed:
     with pytest.raises(cli.UsageError, match='is in the installed xoftr-jax package'):
       cli.check_output('--output', str(f))
   assert cli.check_output('--output', str(tmp_path / 'm.npz')) == tmp_path / 'm.npz'
 
 
 def test_plot_size_is_checked_before_any_work(tmp_path, capsys, monkeypatch):
-  """Two 8200-pixel-wide images make a picture WebP cannot hold: refused before the weights
-  load (it failed after the work, with --output already written); PNG takes it."""
+  """Two 8200-pixel-wide images make a picture WebP cannot hold: refused once decoded (EXIF
+  orientation applied), before the weights load (it failed after the work, with --output
+  already written); PNG takes it."""
   from xoftr_jax import api  # pylint: disable=import-outside-toplevel
   wide = np.random.default_rng(5).integers(0, 256, (16, 8200), np.uint8)
   for name in ('a.png', 'b.png'):
@@ -960,7 +961,17 @@ def test_plot_size_is_checked_before_any_work(tmp_path, capsys, monkeypatch):
   err = capsys.readouterr().err
   assert err.count('\n') == 1 and '16410 x ' in err and 'holds at most 16383' in err, err
   assert not (tmp_path / 'm.npz').exists()
-  cli._check_picture(cli.build_parser().parse_args(['match', *images, '--plot', 'm.png']))
+  cli._check_picture(cli.build_parser().parse_args(['match', *images, '--plot', 'm.png']), wide,
+                     wide)
+  # 100 x 9000 JPEGs whose EXIF orientation (6) OpenCV applies: 9000 wide once decoded.
+  exif = b'Exif\x00\x00II*\x00' + struct.pack('<IHHHIHHI', 8, 1, 0x0112, 3, 1, 6, 0, 0)
+  tall = cv2.imencode('.jpg', np.zeros((9000, 100), np.uint8))[1].tobytes()
+  rotated = tall[:2] + b'\xff\xe1' + struct.pack('>H', len(exif) + 2) + exif + tall[2:]
+  (tmp_path / 'r.jpg').write_bytes(rotated)
+  assert cv2.imread(str(tmp_path / 'r.jpg'), cv2.IMREAD_GRAYSCALE).shape == (100, 9000)
+  assert cli.main(['match', str(tmp_path / 'r.jpg'), str(tmp_path / 'r.jpg'),
+                   '--plot', str(tmp_path / 'r.webp')]) == 2
+  assert '18010 x ' in capsys.readouterr().err
 
 
 def test_match_decodes_each_image_once(tmp_path, images, monkeypatch, capsys):

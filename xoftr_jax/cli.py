@@ -102,29 +102,37 @@ def _package_dirs() -> list[str]:
   return dirs
 
 
+# pip's files for xoftr-jax outside the package, found by name on sys.path (not read from
+# RECORD: a stray metadata directory on sys.path may hold a huge or unreadable one).
+_INSTALLED = ('xoftr_jax-*.dist-info', 'xoftr_jax*.egg-info', 'xoftr_jax*.pth',
+              '__editable__*xoftr_jax*', '__pycache__/__editable__*xoftr_jax*')
+
+
 def _installed_files() -> set:
-  """(device, inode) of the files installed for xoftr-jax outside its directories (every
-  distribution of that name: the console script, an editable install's .pth and finder,
-  which every Python start reads, the metadata)."""
-  import importlib.metadata  # pylint: disable=import-outside-toplevel
-  ids = set()
-  for dist in importlib.metadata.distributions(name='xoftr-jax'):
-    ids.update(_file_id(f.locate()) for f in dist.files or ())
-  return ids - {None}
+  """(device, inode) of the files and metadata directories installed for xoftr-jax beside
+  its package (`_INSTALLED`: an editable install's .pth and finder, which every Python
+  start reads, the metadata) and of its console script."""
+  import glob  # pylint: disable=import-outside-toplevel
+  import shutil  # pylint: disable=import-outside-toplevel
+  import sysconfig  # pylint: disable=import-outside-toplevel
+  found = [shutil.which('xoftr-jax'), os.path.join(sysconfig.get_path('scripts'), 'xoftr-jax')]
+  for entry in dict.fromkeys(sys.path):
+    if os.path.isdir(entry or '.'):
+      found += [m for pattern in _INSTALLED
+                for m in glob.glob(os.path.join(glob.escape(entry or '.'), pattern))]
+  return {_file_id(f) for f in found if f} - {None}
 
 
 def in_package(path) -> bool:
   """Whether `path` lies in the package (every run reads its configs, xoftr_default.py the
   base of the others, and may read its shipped weights) or is one of its installed files:
-  a directory of it, compared by (device, inode) with links resolved (so case variants on a
-  case-insensitive disk too), is `path` or above it, or `path` is an `_installed_files`
-  file. A hard link of a package file elsewhere is not; outputs are written to a new file
+  a directory of it or an `_installed_files` file or directory, compared by (device, inode)
+  with links resolved (so case variants on a case-insensitive disk too), is `path` or above
+  it. A hard link of a package file elsewhere is not; outputs are written to a new file
   and renamed (`files.write_atomic`), so it is never written through."""
-  ids = {_file_id(d) for d in _package_dirs()} - {None}
+  ids = ({_file_id(d) for d in _package_dirs()} | _installed_files()) - {None}
   resolved = pathlib.Path(os.path.realpath(path))
-  if any(_file_id(d) in ids for d in (resolved, *resolved.parents)):
-    return True
-  return _file_id(resolved) in _installed_files()
+  return any(_file_id(d) in ids for d in (resolved, *resolved.parents))
 
 
 def _file_id(path):
@@ -293,24 +301,18 @@ def _check_paths(args) -> None:
     check_output('--plot', args.plot, inputs)
     if not cv2.haveImageWriter(args.plot):
       raise UsageError(f'--plot {args.plot}: not a picture format OpenCV writes (use .png or .jpg)')
-    _check_picture(args)
   if args.output is not None and args.plot is not None and same_file(args.output, args.plot):
     raise UsageError('--output and --plot name the same file')
 
 
-def _check_picture(args) -> None:
-  """--plot's format can hold the picture of the images' sizes (headers only; the demo
-  pair is its --image twice)."""
+def _check_picture(args, image0, image1) -> None:
+  """--plot's format can hold the picture of the decoded images (EXIF orientation applied),
+  checked before the weights load and the matching."""
+  if args.plot is None:
+    return
   from xoftr_jax import visualize  # pylint: disable=import-outside-toplevel
-  from xoftr_jax.data import io  # pylint: disable=import-outside-toplevel
-  if args.command == 'match':
-    names = (args.image0, args.image1)
-  else:
-    from xoftr_jax import demo  # pylint: disable=import-outside-toplevel
-    names = (args.image or demo.example_photo_path(),) * 2
-  sizes = [io.check_image_file(n) for n in names]   # a refused image is named as itself
   try:
-    visualize.check_picture_size(args.plot, *sizes)
+    visualize.check_picture_size(args.plot, image0.shape[1::-1], image1.shape[1::-1])
   except ValueError as e:
     raise UsageError(f'--plot {args.plot}: {e}') from None
 
@@ -399,12 +401,13 @@ def _match_pairs(args, matcher) -> None:
 
 
 def _match(args) -> None:
-  matcher = _matcher(args)
   if args.pairs is not None:
-    _match_pairs(args, matcher)
+    _match_pairs(args, _matcher(args))
     return
   from xoftr_jax import api  # pylint: disable=import-outside-toplevel
   image0, image1 = api.load_image(args.image0), api.load_image(args.image1)   # decoded once
+  _check_picture(args, image0, image1)
+  matcher = _matcher(args)
   t0 = time.perf_counter()
   result = matcher.match(image0, image1)
   _report(args, result, time.perf_counter() - t0, image0, image1)
@@ -412,9 +415,11 @@ def _match(args) -> None:
 
 def _demo(args) -> None:
   from xoftr_jax import demo  # pylint: disable=import-outside-toplevel
+  rgb = demo.read_photo(args.image)
+  _check_picture(args, rgb, rgb)   # the pair is the photo and its warped rendering
   matcher = _matcher(args)
   t0 = time.perf_counter()
-  sample = demo.run(matcher, args.image, seed=demo.SEED if args.seed is None else args.seed)
+  sample = demo.run(matcher, rgb, seed=demo.SEED if args.seed is None else args.seed)
   h, w = sample.image0.shape
   error = (f'{sample.corner_error:.2f} px' if np.isfinite(sample.corner_error)
            else 'no estimate (fewer than 4 matches)')

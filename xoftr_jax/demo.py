@@ -53,9 +53,15 @@ def example_pair(rgb: np.ndarray, seed: int = SEED):
   return io.rgb_to_gray(rgb), thermal, h_0to1
 
 
-def run(matcher, image: str | pathlib.Path | None = None, seed: int = SEED,
+def read_photo(image: str | pathlib.Path | None = None) -> np.ndarray:
+  """uint8 RGB `[H, W, 3]` of `image` (default: the bundled photo)."""
+  return io.read_image(example_photo_path() if image is None else image, color=True)
+
+
+def run(matcher, image: str | pathlib.Path | np.ndarray | None = None, seed: int = SEED,
         ransac_thr: float = 3.0) -> homography_benchmark.Sample:
-  """Builds the example pair from `image` (default: the bundled photo), matches and scores it."""
-  rgb = io.read_image(example_photo_path() if image is None else image, color=True)
+  """Builds the example pair from `image` (a path, default the bundled photo, or the uint8
+  RGB photo of `read_photo`), matches and scores it."""
+  rgb = image if isinstance(image, np.ndarray) else read_photo(image)
   visible, thermal, h_0to1 = example_pair(rgb, seed)
   return homography_benchmark.evaluate_sample(matcher, visible, thermal, h_0to1, ransac_thr)

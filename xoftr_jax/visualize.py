@@ -20,7 +20,8 @@ ORDERS = ('rgb', 'bgr')
 _BAND = 40                                 # the legend band's grey level
 _BAR_WIDTH = 120                           # the confidence colour bar, pixels
 # The longest side OpenCV's encoders write, by extension (others: 2^31 or more).
-MAX_PICTURE_SIDE = {'.webp': 16383, '.jpg': 65500, '.jpeg': 65500, '.jpe': 65500}
+MAX_PICTURE_SIDE = {'.webp': 16383, '.jpg': 65500, '.jpeg': 65500, '.jpe': 65500,
+                    '.gif': 65535, '.avif': 65536}
 
 
 def picture_size(size0, size1, rows: int) -> tuple[int, int]:

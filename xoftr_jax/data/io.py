@@ -19,9 +19,10 @@ import numpy as np
 # declare 30000 x 30000 pixels, and a truncated JPEG decodes to grey with a warning only.
 MAX_IMAGE_PIXELS = 1 << 26   # 67 M pixels (e.g. 8192 x 8192): 400 MB as 16-bit RGB
 # What OpenCV decodes before converting to gray: 16-bit RGB at the pixel limit. Only TIFF
-# (float64, 4 x 16-bit, 4 x float32) and colour PFM (3 x float32) can declare more a pixel.
+# (float64, 4 x 16-bit, 4 x float32), colour PFM (3 x float32) and a progressive JPEG of 4
+# components (2 bytes a coefficient, all kept) can declare more a pixel.
 MAX_DECODED_BYTES = 6 * MAX_IMAGE_PIXELS
-IMAGE_FORMATS = 'PNG, JPEG, TIFF, BMP, WebP, PNM/PFM'
+IMAGE_FORMATS = 'PNG, JPEG, TIFF (not BigTIFF), BMP, WebP, PNM/PFM'
 _HEAD_BYTES = 1 << 16
 
 
@@ -36,7 +37,9 @@ _SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # start-of-frame mark
 # would have jumped over as a segment.
 _JPEG_MARKERS = frozenset([*range(0xC0, 0xD8), 0xD9, 0xDA, 0xDB, 0xDC, 0xDD, *range(0xE0, 0xF0),
                            0xFE])
-_MARKER = re.compile(rb'\xff+[^\x00\xff]')   # libjpeg's next_marker: garbage, FF 00, fills skipped
+# libjpeg's next_marker: garbage, FF 00 and fill bytes skipped. The last FF of a run, not the
+# run (`\xff+` backtracked over each FF of a long run ending in 00: quadratic, hours for 1 MiB).
+_MARKER = re.compile(rb'\xff[^\x00\xff]')
 _NEXT_MARKER = re.compile(rb'\xff[^\x00\xd0-\xd7\xff]')   # in a scan: not FF 00, a restart, a fill
 MAX_JPEG_SCANS = 256          # a progressive JPEG has ~10; each costs a pass over the image
 # Each scan costs libjpeg, per block, its components x (its spectral band Se - Ss + 1, plus
@@ -73,8 +76,7 @@ class _FileWindow:
 
   def search(self, pattern: re.Pattern, pos: int):
     """(start, end) in the file of the first match of `pattern` at or after `pos`, or None.
-    Windows overlap by one byte, which suffices for the two-byte markers searched (only the
-    end of `_MARKER`'s run of FF is used)."""
+    Windows overlap by one byte, which suffices for the two-byte patterns searched."""
     if not self.start <= pos < self.start + len(self.data):
       self._load(pos)
     while len(self.data) > 1:   # (a file cut while read ends the search too)
@@ -89,17 +91,19 @@ class _FileWindow:
 
 
 def _jpeg_scan(data: _FileWindow):
-  """((w, h) of the frame or None, whether the end-of-image marker is reached), walking the
+  """((w, h) of the frame or None, whether the end-of-image marker is reached, bytes a
+  pixel held while decoding: a progressive frame keeps 2 bytes a coefficient of every
+  component, as if not subsampled, for the whole image), walking the
   marker segments by their lengths and the entropy-coded data after each scan to its next
   marker, as a decoder does: an FF D9 inside a comment or thumbnail does not count. Bytes
   between segments are skipped as libjpeg skips them (with its 'extraneous bytes' warning),
   so the walk reads the segments libjpeg reads."""
-  pos, wh, progressive, scans, cost = 2, None, False, 0, 0
+  pos, wh, progressive, scans, cost, pixel_bytes = 2, None, False, 0, 0, 1
   for _ in range(1 << 16):
     found = data.search(_MARKER, pos)
     if found is None:
-      return wh, False
-    pos = found[1] - 2
+      return wh, False, pixel_bytes
+    pos = found[0]
     head = data.read(pos, 4)
     kind = head[1]
     if kind == 0xD8:
@@ -108,13 +112,13 @@ def _jpeg_scan(data: _FileWindow):
       raise _Refused(f'the JPEG marker FF {kind:02X} at offset {pos:,}, which libjpeg refuses '
                      'between segments or skips in a scan (reserved, or TEM)')
     if kind == 0xD9:
-      return wh, True
+      return wh, True, pixel_bytes
     if 0xD0 <= kind <= 0xD7:
       pos += 2
       continue
     length = int.from_bytes(head[2:4], 'big')
     if pos + 4 > data.size or pos + 2 + length > data.size:
-      return wh, False
+      return wh, False, pixel_bytes
     if length < 2:
       raise _Refused(f'a JPEG segment of length {length} at offset {pos:,}')
     if kind in _SOF:
@@ -122,9 +126,10 @@ def _jpeg_scan(data: _FileWindow):
         raise _Refused('a second JPEG frame')
       if length < 8:
         raise _Refused(f'a JPEG frame header of length {length} at offset {pos:,}')
-      frame = data.read(pos, 9)
+      frame = data.read(pos, 10)
       wh = int.from_bytes(frame[7:9], 'big'), int.from_bytes(frame[5:7], 'big')
       progressive = kind in (0xC2, 0xC6, 0xCA, 0xCE)
+      pixel_bytes = 2 * frame[9] if progressive else 1
     if kind == 0xDA:   # a scan: Ns components, spectral band Ss..Se (all 64 if sequential)
       scan = data.read(pos, 2 + min(length, 14))
       ns = scan[4] if length >= 3 else 0
@@ -142,7 +147,7 @@ def _jpeg_scan(data: _FileWindow):
     if kind == 0xDA:                                        # find the scan's next marker
       marker = data.search(_NEXT_MARKER, pos)
       if marker is None:
-        return wh, False
+        return wh, False, pixel_bytes
       pos = marker[0]
   raise _Refused('more than 65,536 JPEG segments')
 
@@ -194,6 +199,8 @@ def _tiff_size(f, head: bytes):
     if tag in (256, 257, 277, 322, 323, 259, 258):
       if tag in found or kind not in (3, 4):
         raise _Refused(f'TIFF tag {tag} given twice or not an integer')
+      if tag != 258 and int.from_bytes(entry[4:8], order) != 1:   # else stored apart: libtiff
+        raise _Refused(f'TIFF tag {tag} with other than one value')   # reads a per-sample list
       width = 2 if kind == 3 else 4
       values = entry[8:8 + width]
       if tag == 258:   # one value a sample (up to 4), stored apart when over 4 bytes
@@ -260,7 +267,7 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
         wh = int.from_bytes(head[16:20], 'big'), int.from_bytes(head[20:24], 'big')
         ended = _png_ends(f, size)
       elif head.startswith(b'\xff\xd8'):
-        wh, ended = _jpeg_scan(_FileWindow(f, size))
+        wh, ended, pixel_bytes = _jpeg_scan(_FileWindow(f, size))
       elif head[:4] in (b'II*\x00', b'MM\x00*'):
         wh, pixel_bytes = _tiff_size(f, head) or (None, 1)
       elif head[:2] == b'BM' and len(head) >= 26:
@@ -466,7 +473,9 @@ def normalize_thermal(array: np.ndarray, method: str = 'minmax', low: float | No
   if hi > lo:
     rows = max(1, (1 << 20) // max(1, int(np.prod(arr.shape[1:]))))
     for r in range(0, arr.shape[0], rows):
-      unit = np.clip((arr[r:r + rows].astype(np.float64) - lo) / (hi - lo), 0.0, 1.0)
+      # Halves (exact): a float64 frame spanning -1e308..1e308 overflowed hi - lo to inf.
+      half = arr[r:r + rows].astype(np.float64) / 2
+      unit = np.clip((half - lo / 2) / (hi / 2 - lo / 2), 0.0, 1.0)
       if finite is not None:
         unit[~finite[r:r + rows]] = 0.0
       out[r:r + rows] = np.round(unit * 255.0) if dtype == np.uint8 else unit
