@@ -481,3 +481,43 @@ def test_normalize_thermal_spans_the_whole_float64_range():
   lo, hi = float(frame16.min()), float(frame16.max())   # the halves change no bit elsewhere
   expected = ((frame16.astype(np.float64) - lo) / (hi - lo)).astype(np.float32)
   np.testing.assert_array_equal(io.normalize_thermal(frame16, dtype=np.float32), expected)
+
+
+def test_decoders_whole_buffers_and_opencv_limits_are_checked_first(tmp_path):
+  """What OpenCV would raise on (a side over 2^20: a 17-byte PGM) or hold whole (a JPEG of 4
+  components in several scans or over 8 bits keeps every coefficient; an animated WebP a
+  canvas and a frame) is refused from the header, as are a million TIFF strips (6.4 s for
+  4 MB); one-scan and 3-component frames, and still WebPs, pass."""
+  (tmp_path / 'side.pgm').write_bytes(b'P5\n1 2000000\n255\n')
+  with pytest.raises(ValueError, match='a side over the limit of 1,048,576'):
+    io.check_image_file(tmp_path / 'side.pgm')
+
+  def jpeg(components, scans, sof=0xC0, bits=8):
+    frame = bytes([0xFF, sof, 0, 8 + 3 * components, bits, 0x20, 0, 0x20, 0, components])
+    frame += b''.join(bytes([i, 0x11, 0]) for i in range(components))
+    per_scan = [list(range(components))] if scans == 1 else [[i] for i in range(components)]
+    body = b''.join(bytes([0xFF, 0xDA, 0, 6 + 2 * len(ids), len(ids)])
+                    + b''.join(bytes([i, 0]) for i in ids) + bytes([0, 63, 0]) for ids in per_scan)
+    return b'\xff\xd8' + frame + body + b'\xff\xd9'
+
+  for name, data, ok in (('seq4.jpg', jpeg(4, 1), True), ('multi4.jpg', jpeg(4, 4), False),
+                         ('multi3.jpg', jpeg(3, 3), True), ('b12.jpg', jpeg(4, 1, 0xC1, 12), False),
+                         ('lossless.jpg', jpeg(4, 1, 0xC3), False)):
+    (tmp_path / name).write_bytes(data)
+    if ok:
+      assert io.check_image_file(tmp_path / name) == (8192, 8192), name
+    else:
+      with pytest.raises(ValueError, match='8192 x 8192 pixels of 8 bytes'):
+        io.check_image_file(tmp_path / name)
+  for flags, ok in ((0x02, False), (0x10, True)):   # animation; alpha only
+    vp8x = b'VP8X' + struct.pack('<IB3x', 10, flags) + (8191).to_bytes(3, 'little') * 2
+    (tmp_path / 'w.webp').write_bytes(b'RIFF' + struct.pack('<I', 4 + len(vp8x)) + b'WEBP' + vp8x)
+    if ok:
+      assert io.check_image_file(tmp_path / 'w.webp') == (8192, 8192)
+    else:
+      with pytest.raises(ValueError, match='pixels of 8 bytes'):
+        io.check_image_file(tmp_path / 'w.webp')
+  strips = [(256, 3, 1, 16), (257, 4, 1, 1 << 20), (273, 4, io.MAX_TIFF_CHUNKS + 1, 4096)]
+  (tmp_path / 's.tif').write_bytes(_tiff(strips))
+  with pytest.raises(ValueError, match='more than 131,072 TIFF strips or tiles'):
+    io.check_image_file(tmp_path / 's.tif')

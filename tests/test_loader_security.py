@@ -972,6 +972,8 @@ def test_plot_size_is_checked_before_any_work(tmp_path, capsys, monkeypatch):
   assert cli.main(['match', str(tmp_path / 'r.jpg'), str(tmp_path / 'r.jpg'),
                    '--plot', str(tmp_path / 'r.webp')]) == 2
   assert '18010 x ' in capsys.readouterr().err
+  assert cli.main(['match', *images, '--plot', str(tmp_path / 'm.pgm')]) == 2   # gray only
+  assert 'holds gray pictures only' in capsys.readouterr().err
 
 
 def test_match_decodes_each_image_once(tmp_path, images, monkeypatch, capsys):

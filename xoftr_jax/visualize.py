@@ -19,9 +19,11 @@ GREEN, RED = (40, 200, 40), (230, 40, 40)  # RGB: inlier / outlier
 ORDERS = ('rgb', 'bgr')
 _BAND = 40                                 # the legend band's grey level
 _BAR_WIDTH = 120                           # the confidence colour bar, pixels
-# The longest side OpenCV's encoders write, by extension (others: 2^31 or more).
+# The longest side OpenCV's encoders write, by extension (others: 2^31 or more), and the
+# formats it writes in gray only (the picture is colour).
 MAX_PICTURE_SIDE = {'.webp': 16383, '.jpg': 65500, '.jpeg': 65500, '.jpe': 65500,
                     '.gif': 65535, '.avif': 65536}
+GRAY_ONLY = ('.pgm', '.pbm')
 
 
 def picture_size(size0, size1, rows: int) -> tuple[int, int]:
@@ -33,8 +35,11 @@ def picture_size(size0, size1, rows: int) -> tuple[int, int]:
 
 def check_picture_size(path, size0, size1, rows: int = 4) -> None:
   """ValueError if `path`'s encoder cannot write the picture of `picture_size` (checked
-  before the work that the picture shows: two 8200-pixel-wide images are over WebP's)."""
+  before the work that the picture shows: two 8200-pixel-wide images are over WebP's; PGM
+  and PBM take no colour)."""
   suffix = pathlib.Path(path).suffix.lower()
+  if suffix in GRAY_ONLY:
+    raise ValueError(f'{suffix} holds gray pictures only; the match picture is colour (use .png)')
   limit = MAX_PICTURE_SIDE.get(suffix)
   w, h = picture_size(size0, size1, rows)
   if limit is not None and max(w, h) > limit:

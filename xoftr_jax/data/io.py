@@ -18,9 +18,12 @@ import numpy as np
 # Image files are checked before OpenCV decodes them (`check_image_file`): a 1-MB PNG may
 # declare 30000 x 30000 pixels, and a truncated JPEG decodes to grey with a warning only.
 MAX_IMAGE_PIXELS = 1 << 26   # 67 M pixels (e.g. 8192 x 8192): 400 MB as 16-bit RGB
+MAX_IMAGE_SIDE = 1 << 20      # OpenCV's own limit (CV_IO_MAX_IMAGE_WIDTH): it raises past it
+MAX_TIFF_CHUNKS = 1 << 17     # strips or tiles (a 4-MB TIFF of 1 M one-row strips took 6.4 s)
 # What OpenCV decodes before converting to gray: 16-bit RGB at the pixel limit. Only TIFF
-# (float64, 4 x 16-bit, 4 x float32), colour PFM (3 x float32) and a progressive JPEG of 4
-# components (2 bytes a coefficient, all kept) can declare more a pixel.
+# (float64, 4 x 16-bit, 4 x float32), colour PFM (3 x float32), a JPEG of 4 components whose
+# coefficients libjpeg keeps whole (2 bytes each: progressive, several scans, or over 8
+# bits) and an animated WebP (two 4-byte canvases) can declare more a pixel.
 MAX_DECODED_BYTES = 6 * MAX_IMAGE_PIXELS
 IMAGE_FORMATS = 'PNG, JPEG, TIFF (not BigTIFF), BMP, WebP, PNM/PFM'
 _HEAD_BYTES = 1 << 16
@@ -92,17 +95,19 @@ class _FileWindow:
 
 def _jpeg_scan(data: _FileWindow):
   """((w, h) of the frame or None, whether the end-of-image marker is reached, bytes a
-  pixel held while decoding: a progressive frame keeps 2 bytes a coefficient of every
-  component, as if not subsampled, for the whole image), walking the
+  pixel held while decoding: a frame decoded from more than one scan, or of more than 8
+  bits, keeps 2 bytes a coefficient of every component, as if not subsampled, for the
+  whole image), walking the
   marker segments by their lengths and the entropy-coded data after each scan to its next
   marker, as a decoder does: an FF D9 inside a comment or thumbnail does not count. Bytes
   between segments are skipped as libjpeg skips them (with its 'extraneous bytes' warning),
   so the walk reads the segments libjpeg reads."""
-  pos, wh, progressive, scans, cost, pixel_bytes = 2, None, False, 0, 0, 1
+  pos, wh, progressive, scans, cost, components, kept = 2, None, False, 0, 0, 1, False
+  result = lambda ended: (wh, ended, 2 * components if kept else 1)
   for _ in range(1 << 16):
     found = data.search(_MARKER, pos)
     if found is None:
-      return wh, False, pixel_bytes
+      return result(False)
     pos = found[0]
     head = data.read(pos, 4)
     kind = head[1]
@@ -112,13 +117,13 @@ def _jpeg_scan(data: _FileWindow):
       raise _Refused(f'the JPEG marker FF {kind:02X} at offset {pos:,}, which libjpeg refuses '
                      'between segments or skips in a scan (reserved, or TEM)')
     if kind == 0xD9:
-      return wh, True, pixel_bytes
+      return result(True)
     if 0xD0 <= kind <= 0xD7:
       pos += 2
       continue
     length = int.from_bytes(head[2:4], 'big')
     if pos + 4 > data.size or pos + 2 + length > data.size:
-      return wh, False, pixel_bytes
+      return result(False)
     if length < 2:
       raise _Refused(f'a JPEG segment of length {length} at offset {pos:,}')
     if kind in _SOF:
@@ -129,7 +134,8 @@ def _jpeg_scan(data: _FileWindow):
       frame = data.read(pos, 10)
       wh = int.from_bytes(frame[7:9], 'big'), int.from_bytes(frame[5:7], 'big')
       progressive = kind in (0xC2, 0xC6, 0xCA, 0xCE)
-      pixel_bytes = 2 * frame[9] if progressive else 1
+      components = frame[9]
+      kept = progressive or frame[4] > 8 or kind in (0xC3, 0xC7, 0xCB, 0xCF)   # or lossless
     if kind == 0xDA:   # a scan: Ns components, spectral band Ss..Se (all 64 if sequential)
       scan = data.read(pos, 2 + min(length, 14))
       ns = scan[4] if length >= 3 else 0
@@ -138,6 +144,7 @@ def _jpeg_scan(data: _FileWindow):
       ss, se = scan[5 + 2 * ns], scan[6 + 2 * ns]
       band = max(se, ss) - ss + 1 if progressive else 64
       scans, cost = scans + 1, cost + ns * (band + _JPEG_PASS_COST)
+      kept = kept or scans > 1   # a frame in several scans is buffered whole
       if scans > MAX_JPEG_SCANS:                            # each a pass over every block
         raise _Refused(f'more than {MAX_JPEG_SCANS} JPEG scans')
       if cost > MAX_JPEG_SCAN_COST:
@@ -147,7 +154,7 @@ def _jpeg_scan(data: _FileWindow):
     if kind == 0xDA:                                        # find the scan's next marker
       marker = data.search(_NEXT_MARKER, pos)
       if marker is None:
-        return wh, False, pixel_bytes
+        return result(False)
       pos = marker[0]
   raise _Refused('more than 65,536 JPEG segments')
 
@@ -195,6 +202,8 @@ def _tiff_size(f, head: bytes):
     if len(entry) < 12:
       return None
     tag, kind = int.from_bytes(entry[:2], order), int.from_bytes(entry[2:4], order)
+    if tag in (273, 324) and int.from_bytes(entry[4:8], order) > MAX_TIFF_CHUNKS:
+      raise _Refused(f'more than {MAX_TIFF_CHUNKS:,} TIFF strips or tiles')
     # width, length, samples per pixel, tile width, length, compression, bits per sample
     if tag in (256, 257, 277, 322, 323, 259, 258):
       if tag in found or kind not in (3, 4):
@@ -250,8 +259,10 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
   or the walk finds what a decoder would read otherwise or pay for beyond the file's size
   (`_Refused`: JPEG marker codes libjpeg refuses or skips, a second frame or start-of-image,
   short frame or scan headers, scans past their count or cost, too many compressed PNG
-  chunks, TIFF tags twice, huge tiles, more than 4 samples a pixel, a TIFF compression other
-  than none / LZW / deflate / PackBits), or more than `MAX_DECODED_BYTES` decoded. A JPEG is
+  chunks, TIFF tags twice or with several values, huge tiles, more than `MAX_TIFF_CHUNKS`
+  strips or tiles, more than 4 samples a pixel, a TIFF compression other than none / LZW /
+  deflate / PackBits), a side over `MAX_IMAGE_SIDE`, or more than `MAX_DECODED_BYTES`
+  decoded. A JPEG is
   walked through a 1-MiB window, so memory does not follow the file's size."""
   name = os.fspath(path)
   if not os.path.isfile(name):
@@ -280,6 +291,7 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
         le = lambda i, j: int.from_bytes(b[i:j], 'little')
         if chunk == b'VP8X':
           wh = 1 + le(24, 27), 1 + le(27, 30)
+          pixel_bytes = 8 if b[20:21] and b[20] & 0x02 else 1   # animated: canvas + frame, RGBA
         elif chunk == b'VP8L' and len(b) >= 25:
           wh = (1 + (b[21] | (b[22] & 0x3F) << 8),
                 1 + (b[22] >> 6 | b[23] << 2 | (b[24] & 0x0F) << 10))
@@ -297,6 +309,9 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
   if wh is None or min(wh) < 1:
     raise ValueError(f'image {name!r}: broken header (no image size, a side of 0, or a PNM '
                      'comment that could end at a CR)')
+  if max(wh) > MAX_IMAGE_SIDE:
+    raise ValueError(f'image {name!r} is {wh[0]} x {wh[1]} pixels, a side over the limit of '
+                     f'{MAX_IMAGE_SIDE:,}')
   if wh[0] * wh[1] > MAX_IMAGE_PIXELS:
     raise ValueError(f'image {name!r} is {wh[0]} x {wh[1]} pixels, over the limit of '
                      f'{MAX_IMAGE_PIXELS:,} (resize it first)')
@@ -313,12 +328,21 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
 def read_image(path: str | os.PathLike, color: bool = False) -> np.ndarray:
   """Reads `path` as uint8 gray `[H, W]` (IMREAD_GRAYSCALE) or RGB `[H, W, 3]`, after
   `check_image_file`."""
-  check_image_file(path)
-  flag = cv2.IMREAD_COLOR if color else cv2.IMREAD_GRAYSCALE
-  image = cv2.imread(os.fspath(path), flag)
+  image = _decode(path, cv2.IMREAD_COLOR if color else cv2.IMREAD_GRAYSCALE)
   if image is None:
     raise FileNotFoundError(f'cannot read image {os.fspath(path)!r} (missing or not an image)')
   return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if color else image
+
+
+def _decode(path, flag: int):
+  """`cv2.imread(path, flag)` after `check_image_file` (None if OpenCV reads nothing); an
+  OpenCV exception becomes a ValueError naming the file."""
+  check_image_file(path)
+  try:
+    return cv2.imread(os.fspath(path), flag)
+  except cv2.error as e:
+    raise ValueError(f'image {os.fspath(path)!r} could not be decoded by OpenCV '
+                     f'({str(e).strip().splitlines()[-1][:200]})') from None
 
 
 def rgb_to_gray(rgb: np.ndarray) -> np.ndarray:
@@ -412,8 +436,7 @@ def read_thermal(path: str | os.PathLike) -> np.ndarray:
   Feed the result to `normalize_thermal` for a uint8 or [0, 1] image.
   """
   name = os.fspath(path)
-  check_image_file(name)   # FileNotFoundError when missing, ValueError when refused
-  image = cv2.imread(name, cv2.IMREAD_ANYDEPTH)
+  image = _decode(name, cv2.IMREAD_ANYDEPTH)   # FileNotFoundError if missing, ValueError if refused
   if image is None:
     raise ValueError(f'image {name!r} could not be decoded by OpenCV (a variant of its format '
                      'OpenCV does not read, or damaged data)')
