@@ -52,8 +52,7 @@ def test_default_loading_uses_the_stored_config(shipped):
 def test_square_padding_feeds_the_model_as_training_does(shipped):
   """`pad_square`: the API's matches equal the model on a square-padded input with masks."""
   from xoftr_jax.data import io
-  visible, thermal, _ = demo.example_pair(demo.io.read_image(demo.example_photo_path(), color=True),
-                                          seed=0)
+  visible, thermal, _ = demo.example_pair(demo.read_photo(), seed=0)
   got = shipped.match(visible, thermal)
   # Square padding and coarse masks as train.py builds them (io.pad_bottom_right), on the API's resize.
   images, masks, scales = [], [], []
@@ -89,7 +88,7 @@ def test_overrides_apply_to_the_stored_config_and_the_file_is_parsed_once(shippe
 
 
 def test_example_pair_is_deterministic_and_cross_modal():
-  rgb = demo.io.read_image(demo.example_photo_path(), color=True)
+  rgb = demo.read_photo()
   a, b = demo.example_pair(rgb, seed=3), demo.example_pair(rgb, seed=3)
   for x, y in zip(a, b):
     np.testing.assert_array_equal(x, y)

@@ -183,11 +183,10 @@ def draw_matches(image0: np.ndarray, image1: np.ndarray, keypoints0: np.ndarray,
     if max_lines is None and top_n is not None and len(chosen) < len(np.concatenate(groups)):
       counts += ' (the most confident)'
     lines.append(counts)
-  rows = len(lines) + (1 if key else 0)
-  top = LINE_HEIGHT * rows + 6 if rows else 0
   ha, wa = a.shape[:2]
   hb, wb = b.shape[:2]
-  width, height = picture_size((wa, ha), (wb, hb), rows)
+  width, height = picture_size((wa, ha), (wb, hb), len(lines) + (1 if key else 0))
+  top = height - max(ha, hb)   # the band's height
   canvas = np.full((height, width, 3), 255, np.uint8)
   canvas[:top] = _BAND
   canvas[top:top + ha, :wa] = a

@@ -95,11 +95,10 @@ class _FileWindow:
 
 def _jpeg_scan(data: _FileWindow):
   """((w, h) of the frame or None, whether the end-of-image marker is reached, bytes a
-  pixel held while decoding: a frame decoded from more than one scan, or of more than 8
-  bits, keeps 2 bytes a coefficient of every component, as if not subsampled, for the
-  whole image), walking the
-  marker segments by their lengths and the entropy-coded data after each scan to its next
-  marker, as a decoder does: an FF D9 inside a comment or thumbnail does not count. Bytes
+  pixel held while decoding: a progressive or lossless frame, one in several scans or of
+  more than 8 bits keeps 2 bytes a coefficient of every component, as if not subsampled,
+  for the whole image), walking the marker segments by their lengths and the entropy-coded
+  data after each scan to its next marker, as a decoder does: an FF D9 inside a comment or thumbnail does not count. Bytes
   between segments are skipped as libjpeg skips them (with its 'extraneous bytes' warning),
   so the walk reads the segments libjpeg reads."""
   pos, wh, progressive, scans, cost, components, kept = 2, None, False, 0, 0, 1, False
@@ -191,7 +190,8 @@ _TIFF_COMPRESSIONS = {1: 'none', 5: 'LZW', 8: 'deflate', 32946: 'deflate', 32773
 def _tiff_size(f, head: bytes):
   """((w, h), bytes a pixel decoded) of the first image of a TIFF, None if a size tag is
   missing; refused if a tag is given twice (libtiff keeps the first, a reader of the last
-  would be fooled), with more than 4 samples a pixel, a compression not in
+  would be fooled) or, but bits per sample, with several values, with more than 4 samples a
+  pixel, more than `MAX_TIFF_CHUNKS` strips or tiles, a compression not in
   `_TIFF_COMPRESSIONS`, or a tile far larger than the image (libtiff decodes whole tiles)."""
   order = 'little' if head[:2] == b'II' else 'big'
   f.seek(int.from_bytes(head[4:8], order))
@@ -208,22 +208,18 @@ def _tiff_size(f, head: bytes):
     if tag in (256, 257, 277, 322, 323, 259, 258):
       if tag in found or kind not in (3, 4):
         raise _Refused(f'TIFF tag {tag} given twice or not an integer')
-      if tag != 258 and int.from_bytes(entry[4:8], order) != 1:   # else stored apart: libtiff
-        raise _Refused(f'TIFF tag {tag} with other than one value')   # reads a per-sample list
-      width = 2 if kind == 3 else 4
-      values = entry[8:8 + width]
-      if tag == 258:   # one value a sample (up to 4), stored apart when over 4 bytes
-        n = min(int.from_bytes(entry[4:8], order), 4)
-        if n * width > 4:
-          here = f.tell()
-          f.seek(int.from_bytes(entry[8:12], order))
-          values = f.read(n * width)
-          f.seek(here)
-        else:
-          values = entry[8:8 + n * width]
-        values = max((values[i:i + width] for i in range(0, len(values) - width + 1, width)),
-                     key=lambda v: int.from_bytes(v, order), default=b'\x08')
-      found[tag] = int.from_bytes(values, order)
+      n, width = int.from_bytes(entry[4:8], order), 2 if kind == 3 else 4
+      if tag != 258 and n != 1:   # else stored apart: libtiff reads a per-sample list
+        raise _Refused(f'TIFF tag {tag} with other than one value')
+      n = min(n, 4)   # bits per sample: one value a sample, stored apart when over 4 bytes
+      values = entry[8:8 + n * width]
+      if n * width > 4:
+        here = f.tell()
+        f.seek(int.from_bytes(entry[8:12], order))
+        values = f.read(n * width)
+        f.seek(here)
+      found[tag] = max((int.from_bytes(values[i:i + width], order)
+                        for i in range(0, len(values) - width + 1, width)), default=8)
   if found.get(277, 1) > 4:
     raise _Refused('more than 4 TIFF samples a pixel')
   compression = found.get(259, 1)
@@ -262,8 +258,8 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
   chunks, TIFF tags twice or with several values, huge tiles, more than `MAX_TIFF_CHUNKS`
   strips or tiles, more than 4 samples a pixel, a TIFF compression other than none / LZW /
   deflate / PackBits), a side over `MAX_IMAGE_SIDE`, or more than `MAX_DECODED_BYTES`
-  decoded. A JPEG is
-  walked through a 1-MiB window, so memory does not follow the file's size."""
+  decoded. A JPEG is walked through a 1-MiB window, so memory does not follow the file's
+  size."""
   name = os.fspath(path)
   if not os.path.isfile(name):
     raise FileNotFoundError(f'cannot read image {name!r} (missing or not a file)')

@@ -7,7 +7,6 @@ matplotlib), so the benchmarks need no plotting dependency.
 """
 from __future__ import annotations
 
-import pathlib
 from collections.abc import Mapping, Sequence
 
 import cv2
