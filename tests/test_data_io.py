@@ -485,24 +485,31 @@ def test_normalize_thermal_spans_the_whole_float64_range():
 
 def test_decoders_whole_buffers_and_opencv_limits_are_checked_first(tmp_path):
   """What OpenCV would raise on (a side over 2^20: a 17-byte PGM) or hold whole (a JPEG of 4
-  components in several scans or over 8 bits keeps every coefficient; an animated WebP a
+  components in several scans, or in one scan of fewer, or over 8 bits keeps every
+  coefficient; an animated WebP a
   canvas and a frame) is refused from the header, as are a million TIFF strips (6.4 s for
   4 MB); one-scan and 3-component frames, and still WebPs, pass."""
   (tmp_path / 'side.pgm').write_bytes(b'P5\n1 2000000\n255\n')
   with pytest.raises(ValueError, match='a side over the limit of 1,048,576'):
     io.check_image_file(tmp_path / 'side.pgm')
 
-  def jpeg(components, scans, sof=0xC0, bits=8):
+  def jpeg(components, per_scan=None, sof=0xC0, bits=8):
+    """An 8192^2 JPEG header of `components` in scans of `per_scan`'s components (one of all)."""
     frame = bytes([0xFF, sof, 0, 8 + 3 * components, bits, 0x20, 0, 0x20, 0, components])
     frame += b''.join(bytes([i, 0x11, 0]) for i in range(components))
-    per_scan = [list(range(components))] if scans == 1 else [[i] for i in range(components)]
+    per_scan = per_scan or [list(range(components))]
     body = b''.join(bytes([0xFF, 0xDA, 0, 6 + 2 * len(ids), len(ids)])
                     + b''.join(bytes([i, 0]) for i in ids) + bytes([0, 63, 0]) for ids in per_scan)
     return b'\xff\xd8' + frame + body + b'\xff\xd9'
 
-  for name, data, ok in (('seq4.jpg', jpeg(4, 1), True), ('multi4.jpg', jpeg(4, 4), False),
-                         ('multi3.jpg', jpeg(3, 3), True), ('b12.jpg', jpeg(4, 1, 0xC1, 12), False),
-                         ('lossless.jpg', jpeg(4, 1, 0xC3), False)):
+  # one4: a single scan of one of 4 components (libjpeg buffers a frame whose first scan
+  # holds fewer components than it has).
+  for name, data, ok in (('seq4.jpg', jpeg(4), True),
+                         ('multi4.jpg', jpeg(4, [[0], [1], [2], [3]]), False),
+                         ('one4.jpg', jpeg(4, [[0]]), False),
+                         ('multi3.jpg', jpeg(3, [[0], [1], [2]]), True),
+                         ('b12.jpg', jpeg(4, None, 0xC1, 12), False),
+                         ('lossless.jpg', jpeg(4, None, 0xC3), False)):
     (tmp_path / name).write_bytes(data)
     if ok:
       assert io.check_image_file(tmp_path / name) == (8192, 8192), name
@@ -521,3 +528,30 @@ def test_decoders_whole_buffers_and_opencv_limits_are_checked_first(tmp_path):
   (tmp_path / 's.tif').write_bytes(_tiff(strips))
   with pytest.raises(ValueError, match='more than 131,072 TIFF strips or tiles'):
     io.check_image_file(tmp_path / 's.tif')
+
+
+def test_pnm_numbers_are_read_to_their_end_as_opencv_reads_them(tmp_path):
+  """A PNM header padded so that its height straddles byte 1024 is read whole (a fixed
+  1024-byte window once read 100 x 1 where OpenCV decoded 100 x 10000); a height that runs
+  to the end of the bytes the check reads is refused; whatever passes the check decodes at
+  the size it declared, or the file is refused naming it."""
+  def pgm(pad, w, h):
+    return b'P5\n' + b' ' * pad + f'{w} {h}\n255\n'.encode() + bytes(w * h)
+  pad = 1023 - len(b'P5\n') - len(b'100 ')   # the height's first digit at byte 1023
+  (tmp_path / 'cut.pgm').write_bytes(pgm(pad, 100, 10000))
+  assert io.check_image_file(tmp_path / 'cut.pgm') == (100, 10000)
+  assert io.read_thermal(tmp_path / 'cut.pgm').shape == (10000, 100)
+  (tmp_path / 'big.pgm').write_bytes(pgm(pad, 16384, 16384)[:4096])
+  with pytest.raises(ValueError, match='is 16384 x 16384 pixels, over the limit'):
+    io.check_image_file(tmp_path / 'big.pgm')
+  window = 1 << 16
+  (tmp_path / 'edge.pgm').write_bytes(pgm(window - len(b'P5\n100 1'), 100, 10000))
+  with pytest.raises(ValueError, match="edge.pgm': broken header"):
+    io.check_image_file(tmp_path / 'edge.pgm')
+  (tmp_path / 'ok.pgm').write_bytes(pgm(0, 8, 6))
+  with pytest.MonkeyPatch.context() as patch:   # a header check that read it otherwise
+    patch.setattr(io, 'check_image_file', lambda path: (6, 8))
+    assert io.read_image(tmp_path / 'ok.pgm').shape == (6, 8)   # turned (EXIF): accepted
+    patch.setattr(io, 'check_image_file', lambda path: (8, 5))
+    with pytest.raises(ValueError, match="ok.pgm' decoded as 8 x 6 pixels, not the 8 x 5"):
+      io.read_thermal(tmp_path / 'ok.pgm')

@@ -22,8 +22,9 @@ MAX_IMAGE_SIDE = 1 << 20      # OpenCV's own limit (CV_IO_MAX_IMAGE_WIDTH): it r
 MAX_TIFF_CHUNKS = 1 << 17     # strips or tiles (a 4-MB TIFF of 1 M one-row strips took 6.4 s)
 # What OpenCV decodes before converting to gray: 16-bit RGB at the pixel limit. Only TIFF
 # (float64, 4 x 16-bit, 4 x float32), colour PFM (3 x float32), a JPEG of 4 components whose
-# coefficients libjpeg keeps whole (2 bytes each: progressive, several scans, or over 8
-# bits) and an animated WebP (two 4-byte canvases) can declare more a pixel.
+# coefficients libjpeg keeps whole (2 bytes each: progressive, several scans or fewer
+# components in its first scan, or over 8 bits) and an animated WebP (two 4-byte canvases)
+# can declare more a pixel.
 MAX_DECODED_BYTES = 6 * MAX_IMAGE_PIXELS
 IMAGE_FORMATS = 'PNG, JPEG, TIFF (not BigTIFF), BMP, WebP, PNM/PFM'
 _HEAD_BYTES = 1 << 16
@@ -95,12 +96,13 @@ class _FileWindow:
 
 def _jpeg_scan(data: _FileWindow):
   """((w, h) of the frame or None, whether the end-of-image marker is reached, bytes a
-  pixel held while decoding: a progressive or lossless frame, one in several scans or of
-  more than 8 bits keeps 2 bytes a coefficient of every component, as if not subsampled,
-  for the whole image), walking the marker segments by their lengths and the entropy-coded
-  data after each scan to its next marker, as a decoder does: an FF D9 inside a comment or thumbnail does not count. Bytes
-  between segments are skipped as libjpeg skips them (with its 'extraneous bytes' warning),
-  so the walk reads the segments libjpeg reads."""
+  pixel held while decoding: a progressive or lossless frame, one in several scans (or
+  whose first scan holds fewer components than the frame) or of more than 8 bits keeps 2
+  bytes a coefficient of every component, as if not subsampled, for the whole image),
+  walking the marker segments by their lengths and the entropy-coded data after each scan
+  to its next marker, as a decoder does: an FF D9 inside a comment or thumbnail does not
+  count. Bytes between segments are skipped as libjpeg skips them (with its 'extraneous
+  bytes' warning), so the walk reads the segments libjpeg reads."""
   pos, wh, progressive, scans, cost, components, kept = 2, None, False, 0, 0, 1, False
   result = lambda ended: (wh, ended, 2 * components if kept else 1)
   for _ in range(1 << 16):
@@ -143,7 +145,9 @@ def _jpeg_scan(data: _FileWindow):
       ss, se = scan[5 + 2 * ns], scan[6 + 2 * ns]
       band = max(se, ss) - ss + 1 if progressive else 64
       scans, cost = scans + 1, cost + ns * (band + _JPEG_PASS_COST)
-      kept = kept or scans > 1   # a frame in several scans is buffered whole
+      # A frame in several scans, or whose first scan holds fewer components than the frame
+      # (libjpeg's has_multiple_scans), is buffered whole.
+      kept = kept or scans > 1 or ns < components
       if scans > MAX_JPEG_SCANS:                            # each a pass over every block
         raise _Refused(f'more than {MAX_JPEG_SCANS} JPEG scans')
       if cost > MAX_JPEG_SCAN_COST:
@@ -236,13 +240,17 @@ def _tiff_size(f, head: bytes):
 
 
 def _pnm_size(head: bytes):
-  """(w, h) of a PNM / PFM header: ASCII whitespace between fields, `#` comments to the end
-  of the line; None if a comment could end at a CR as well as at the LF (readers differ)."""
+  """(w, h) of a PNM / PFM header (`head`: the file's first bytes) as OpenCV reads it: ASCII
+  whitespace between fields, `#` comments to the end of the line, each number to its last
+  digit; None if a comment could end at a CR as well as at the LF (readers differ), or if
+  the height is not followed by a separator within `head` (its digits could go on past the
+  bytes read: a header cut at a fixed offset read 32768 x 3 where OpenCV read 32768 x 32767)."""
   def fields(line_ends: bytes):
-    text = re.sub(rb'#[^' + line_ends + rb']*', b' ', head[2:1024])
-    return text.split()[:2]   # bytes.split: ASCII whitespace only
+    text = re.sub(rb'#[^' + line_ends + rb']*', b' ', head[2:])
+    found = re.match(rb'\s*(\S+)\s+(\S+)\s', text)   # ASCII whitespace, as OpenCV's isspace
+    return found and found.groups()
   tokens = fields(b'\n')
-  if tokens != fields(b'\n\r') or len(tokens) < 2 or not all(t.isdigit() for t in tokens):
+  if not tokens or tokens != fields(b'\n\r') or not all(t.isdigit() for t in tokens):
     return None
   return int(tokens[0]), int(tokens[1])
 
@@ -332,13 +340,18 @@ def read_image(path: str | os.PathLike, color: bool = False) -> np.ndarray:
 
 def _decode(path, flag: int):
   """`cv2.imread(path, flag)` after `check_image_file` (None if OpenCV reads nothing); an
-  OpenCV exception becomes a ValueError naming the file."""
-  check_image_file(path)
+  OpenCV exception, or an image of another size than its header declared (turned by its
+  EXIF orientation or not), becomes a ValueError naming the file."""
+  wh = check_image_file(path)
   try:
-    return cv2.imread(os.fspath(path), flag)
+    image = cv2.imread(os.fspath(path), flag)
   except cv2.error as e:
     raise ValueError(f'image {os.fspath(path)!r} could not be decoded by OpenCV '
                      f'({str(e).strip().splitlines()[-1][:200]})') from None
+  if image is not None and (image.shape[1], image.shape[0]) not in (wh, wh[::-1]):
+    raise ValueError(f'image {os.fspath(path)!r} decoded as {image.shape[1]} x '
+                     f'{image.shape[0]} pixels, not the {wh[0]} x {wh[1]} its header declares')
+  return image
 
 
 def rgb_to_gray(rgb: np.ndarray) -> np.ndarray:
