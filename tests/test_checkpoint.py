@@ -90,6 +90,17 @@ def test_missing_unexpected_and_mismatched_keys_are_listed(small):
   assert 'missing keys (1): fine_matching.fine_proj.weight' in msg
   assert 'unexpected keys (1): backbone.extra.weight' in msg
   assert 'coarse_matching.final_proj.bias: checkpoint (5,)' in msg
+  # 4-D values that fit no layout rule reach the shape check as they are, named: a 3x3
+  # kernel for a 1x1 convolution (numpy's reshape raised), a bias of the right size as
+  # [2, C / 2, 1, 1] (the mask-token rule flattened it into the bias).
+  d = state['coarse_matching.final_proj.weight'].shape[0]
+  bias = state['backbone.bn1.bias']
+  odd = {**state, 'coarse_matching.final_proj.weight': np.zeros((d, d, 3, 3), np.float32),
+         'backbone.bn1.bias': bias.reshape(2, -1, 1, 1)}
+  with pytest.raises(checkpoint.CheckpointError) as err:
+    checkpoint.from_torch_state_dict(odd, template, 'odd.safetensors')
+  assert f'coarse_matching.final_proj.weight: checkpoint ({d}, {d}, 3, 3)' in str(err.value)
+  assert f'backbone.bn1.bias: checkpoint (2, {bias.size // 2}, 1, 1)' in str(err.value)
 
 
 def test_other_architecture_is_named(fixtures_dir, small):

@@ -1,5 +1,8 @@
 """Image helpers, the batch-format checker and the pretraining normalisation."""
+import os
 import struct
+import subprocess
+import sys
 import zlib
 
 import cv2
@@ -533,8 +536,9 @@ def test_decoders_whole_buffers_and_opencv_limits_are_checked_first(tmp_path):
 def test_pnm_numbers_are_read_to_their_end_as_opencv_reads_them(tmp_path):
   """A PNM header padded so that its height straddles byte 1024 is read whole (a fixed
   1024-byte window once read 100 x 1 where OpenCV decoded 100 x 10000); a height that runs
-  to the end of the bytes the check reads is refused; whatever passes the check decodes at
-  the size it declared, or the file is refused naming it."""
+  to the end of the bytes the check reads, or a number not ended by whitespace, is refused;
+  whatever passes the check decodes at the size it declared, or the file is refused naming
+  it; and OpenCV's own pixel limit is the check's in a process that imports xoftr_jax first."""
   def pgm(pad, w, h):
     return b'P5\n' + b' ' * pad + f'{w} {h}\n255\n'.encode() + bytes(w * h)
   pad = 1023 - len(b'P5\n') - len(b'100 ')   # the height's first digit at byte 1023
@@ -548,6 +552,10 @@ def test_pnm_numbers_are_read_to_their_end_as_opencv_reads_them(tmp_path):
   (tmp_path / 'edge.pgm').write_bytes(pgm(window - len(b'P5\n100 1'), 100, 10000))
   with pytest.raises(ValueError, match="edge.pgm': broken header"):
     io.check_image_file(tmp_path / 'edge.pgm')
+  # OpenCV drops the byte after a number unread: '100#10000' is 100 then 10000, no comment.
+  (tmp_path / 'hash.pgm').write_bytes(b'P5\n100#10000\n1 255\n' + bytes(100 * 10000))
+  with pytest.raises(ValueError, match="hash.pgm': broken header"):
+    io.check_image_file(tmp_path / 'hash.pgm')
   (tmp_path / 'ok.pgm').write_bytes(pgm(0, 8, 6))
   with pytest.MonkeyPatch.context() as patch:   # a header check that read it otherwise
     patch.setattr(io, 'check_image_file', lambda path: (6, 8))
@@ -555,3 +563,13 @@ def test_pnm_numbers_are_read_to_their_end_as_opencv_reads_them(tmp_path):
     patch.setattr(io, 'check_image_file', lambda path: (8, 5))
     with pytest.raises(ValueError, match="ok.pgm' decoded as 8 x 6 pixels, not the 8 x 5"):
       io.read_thermal(tmp_path / 'ok.pgm')
+  side = int(io.MAX_IMAGE_PIXELS ** 0.5)   # OpenCV's limit: at it (no data) and one row past
+  for name, h in (('at.pgm', side), ('past.pgm', side + 1)):
+    (tmp_path / name).write_bytes(f'P5\n{side} {h}\n255\n'.encode())
+  code = ('import sys, xoftr_jax, cv2\nfor f in sys.argv[1:]:\n  try:\n    cv2.imread(f)\n'
+          '  except cv2.error as e:\n    print(f, e)')
+  out = subprocess.run([sys.executable, '-c', code, str(tmp_path / 'at.pgm'),
+                        str(tmp_path / 'past.pgm')], check=True, capture_output=True, text=True,
+                       env={k: v for k, v in os.environ.items() if k != 'OPENCV_IO_MAX_IMAGE_PIXELS'})
+  assert [line.split()[0] for line in out.stdout.splitlines()
+          if 'CV_IO_MAX_IMAGE_PIXELS' in line] == [str(tmp_path / 'past.pgm')]

@@ -473,17 +473,47 @@ def test_zip_directory_is_walked_before_zipfile_reads_it(tmp_path):
   with pytest.raises(checkpoint.CheckpointError, match=r'zip directory of 3,000 members in [\d,]+ '
                      'bytes; at most 65,536 members in 65,536 bytes'):
     checkpoint.read_torch_state_dict(_zip_of(tmp_path / 'many.ckpt', 3000), max_bytes=1 * MiB)
-  path = tmp_path / 'prepended.ckpt'   # data before the archive: zipfile finds it, so do we
-  ok = write_ckpt(tmp_path / 'ok.ckpt', op_lightning(
-      [('w', op_tensor(op_storage('0', 2), 0, (2,), (1,)))]), {'0': floats(1, 2)})
-  path.write_bytes(b'#!prefix\n' + ok.read_bytes())
-  np.testing.assert_array_equal(checkpoint.read_torch_state_dict(path)['w'], [1, 2])
-  data = bytearray(ok.read_bytes())   # a directory offset past the directory: every member
-  end = data.rfind(zipfile.stringEndArchive)   # would be read before the file (EINVAL)
-  data[end + 16:end + 20] = struct.pack('<I', 1 << 31)
+  data = bytearray(_weights_zip(tmp_path / 'ok.ckpt', 1).read_bytes())  # a directory offset past
+  end = data.rfind(zipfile.stringEndArchive)   # the directory: every member would be read
+  data[end + 16:end + 20] = struct.pack('<I', 1 << 31)   # before the file (EINVAL)
   (tmp_path / 'past.ckpt').write_bytes(bytes(data))
-  with pytest.raises(checkpoint.CheckpointError, match='directory offset 2,147,483,648 lies past'):
+  with pytest.raises(checkpoint.CheckpointError, match='directory offset 2,147,483,648 is not'):
     checkpoint.read_torch_state_dict(tmp_path / 'past.ckpt')
+
+
+def _weights_zip(path, value: float) -> pathlib.Path:
+  return write_ckpt(path, op_lightning([('w', op_tensor(op_storage('0', 2), 0, (2,), (1,)))]),
+                    {'0': floats(value, value)})
+
+
+def test_zip_directories_are_found_where_torch_finds_them(tmp_path):
+  """zipfile reads the directory just before the end records and shifts the members by any
+  difference from the offsets written; torch's reader takes the offsets (and the zip64
+  locator) as written. A file that the two read as different weights is refused: data
+  before the archive, two directories, two zip64 records. A zip64 end record whose locator
+  names it loads."""
+  a, b = (_weights_zip(tmp_path / f'{n}.ckpt', v).read_bytes() for n, v in (('a', 1), ('b', 2)))
+  start = zipfile.ZipFile(tmp_path / 'a.ckpt').start_dir
+  end = a.rfind(zipfile.stringEndArchive)
+  (tmp_path / 'prepended.ckpt').write_bytes(b'#!prefix\n' + a)
+  (tmp_path / 'two.ckpt').write_bytes(a[:end] + b[:end] + a[end:])   # offset: a's directory
+  for name in ('prepended.ckpt', 'two.ckpt'):
+    with pytest.raises(checkpoint.CheckpointError, match='is not where the directory is'):
+      checkpoint.read_torch_state_dict(tmp_path / name)
+
+  def zip64(body: bytes, locator_at=None) -> bytes:
+    """`body` (members and directory) with a zip64 end record, its locator, a's end record."""
+    count, size = struct.unpack_from('<HHII', a, end + 8)[1:3]
+    record = struct.pack(zipfile.structEndArchive64, zipfile.stringEndArchive64, 44, 45, 45,
+                         0, 0, count, count, size, start)
+    locator = struct.pack(zipfile.structEndArchive64Locator, zipfile.stringEndArchive64Locator,
+                          0, len(body) if locator_at is None else locator_at, 1)
+    return body + record + locator + a[end:]
+  (tmp_path / 'z64.ckpt').write_bytes(zip64(a[:end]))
+  np.testing.assert_array_equal(checkpoint.read_torch_state_dict(tmp_path / 'z64.ckpt')['w'], [1, 1])
+  (tmp_path / 'z64_moved.ckpt').write_bytes(zip64(a[:end], locator_at=start))
+  with pytest.raises(checkpoint.CheckpointError, match='its zip64 locator names the record at'):
+    checkpoint.read_torch_state_dict(tmp_path / 'z64_moved.ckpt')
 
 
 def test_names_from_the_file_are_shown_escaped_and_short(tmp_path, small):

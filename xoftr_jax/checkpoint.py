@@ -219,16 +219,32 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
   if declared > MAX_ZIP_ENTRIES or dir_size > bound:
     raise CheckpointError(f'{path}: zip directory of {declared:,} members in {dir_size:,} bytes; '
                           f'at most {MAX_ZIP_ENTRIES:,} members in {bound:,} bytes are read')
-  start = end[zipfile._ECD_LOCATION] - dir_size   # where zipfile looks (data may be prepended)
-  if end[zipfile._ECD_SIGNATURE] == zipfile.stringEndArchive64:
-    start -= zipfile.sizeEndCentDir64 + zipfile.sizeEndCentDir64Locator
+  # zipfile reads the directory just before the end records (and a zip64 record just before
+  # its locator), and shifts every member by the difference from the offsets written; torch's
+  # reader (miniz) reads them where the offsets (and the locator) say. A file where the two
+  # differ (data prepended, two directories, two zip64 records) holds two sets of weights:
+  # refused, torch.save never writes one.
+  record = end[zipfile._ECD_LOCATION]
+  zip64 = end[zipfile._ECD_SIGNATURE] == zipfile.stringEndArchive64
+  if zip64:
+    record -= zipfile.sizeEndCentDir64 + zipfile.sizeEndCentDir64Locator
+  start = record - dir_size
   if start < 0:
     raise CheckpointError(f'{path}: broken zip archive (the directory starts before the file)')
-  if start < end[zipfile._ECD_OFFSET]:   # zipfile would shift every member before the file
+  if start != end[zipfile._ECD_OFFSET]:
     raise CheckpointError(f'{path}: broken zip archive (the directory offset '
-                          f'{end[zipfile._ECD_OFFSET]:,} lies past where it is, {start:,})')
+                          f'{end[zipfile._ECD_OFFSET]:,} is not where the directory is, '
+                          f'{start:,}: readers would find other members)')
   try:
     with open(path, 'rb') as f:
+      if zip64:
+        f.seek(record + zipfile.sizeEndCentDir64)
+        locator = f.read(zipfile.sizeEndCentDir64Locator)
+        _, disk, where, disks = struct.unpack(zipfile.structEndArchive64Locator, locator)
+        if (disk, where, disks) != (0, record, 1):
+          raise CheckpointError(f'{path}: broken zip archive (its zip64 locator names the '
+                                f'record at {where:,} of disk {disk} of {disks}, not the one '
+                                f'at {record:,}: readers would find other members)')
       f.seek(start)
       directory = f.read(dir_size)
   except OSError as e:
@@ -866,14 +882,16 @@ def torch_key(collection: str, path: tuple[str, ...]) -> str:
 
 
 def to_flax_layout(value: np.ndarray, want: tuple[int, ...]) -> np.ndarray:
+  """A PyTorch tensor in the Flax layout of a variable of shape `want`; a value whose
+  shape fits no rule is returned as it is, for the merge to refuse it by name."""
   if value.ndim == 4 and len(want) == 4:        # Conv [O, I, kh, kw] -> [kh, kw, I, O]
     value = value.transpose(2, 3, 1, 0)
-  elif value.ndim == 4 and len(want) == 2:      # 1x1 Conv used as Dense
+  elif value.ndim == 4 and len(want) == 2 and value.shape[2:] == (1, 1):   # 1x1 Conv as Dense
     value = value.reshape(value.shape[:2]).T
   elif value.ndim == 2:                         # Linear [O, I] -> [I, O]
     value = value.T
-  elif value.ndim == 4 and len(want) == 1:      # mask token [1, C, 1, 1] -> [C]
-    value = value.reshape(-1)
+  elif value.ndim == 4 and len(want) == 1 and value.shape[:1] + value.shape[2:] == (1, 1, 1):
+    value = value.reshape(-1)                   # mask token [1, C, 1, 1] -> [C]
   return value
 
 

@@ -239,20 +239,36 @@ def _tiff_size(f, head: bytes):
   return (w, h), found.get(277, 1) * -(-max(found.get(258, 1), 1) // 8)
 
 
+_PNM_SPACE = frozenset(b' \t\n\r\x0b\x0c')   # C's isspace, OpenCV's separators
+
+
 def _pnm_size(head: bytes):
-  """(w, h) of a PNM / PFM header (`head`: the file's first bytes) as OpenCV reads it: ASCII
-  whitespace between fields, `#` comments to the end of the line, each number to its last
-  digit; None if a comment could end at a CR as well as at the LF (readers differ), or if
-  the height is not followed by a separator within `head` (its digits could go on past the
-  bytes read: a header cut at a fixed offset read 32768 x 3 where OpenCV read 32768 x 32767)."""
-  def fields(line_ends: bytes):
-    text = re.sub(rb'#[^' + line_ends + rb']*', b' ', head[2:])
-    found = re.match(rb'\s*(\S+)\s+(\S+)\s', text)   # ASCII whitespace, as OpenCV's isspace
-    return found and found.groups()
-  tokens = fields(b'\n')
-  if not tokens or tokens != fields(b'\n\r') or not all(t.isdigit() for t in tokens):
-    return None
-  return int(tokens[0]), int(tokens[1])
+  """(w, h) of a PNM / PFM header (`head`: the file's first bytes), read as OpenCV's
+  `ReadNumber` reads it: before each number whitespace and `#` comments (to a LF or CR),
+  then its digits. OpenCV drops the byte after a number unread, whatever it is (`32768#32767`
+  is 32768 then 32767, not a comment), so a number must end at whitespace here. None when
+  a comment ends at a lone CR (other readers end it at the LF only), when a number is not
+  ended within `head` (its digits could go on past the bytes read), or on anything else."""
+  pos, size = 2, []
+  while len(size) < 2:
+    while pos < len(head) and not 0x30 <= head[pos] <= 0x39:
+      if head[pos] == 0x23:                                      # '#': a comment
+        ends = [k for k in (head.find(b'\n', pos), head.find(b'\r', pos)) if k >= 0]
+        if not ends or head[min(ends)] == 0x0D and head[min(ends) + 1:min(ends) + 2] != b'\n':
+          return None
+        pos = min(ends) + 1
+      elif head[pos] in _PNM_SPACE:
+        pos += 1
+      else:
+        return None
+    start = pos
+    while pos < len(head) and 0x30 <= head[pos] <= 0x39 and pos - start <= 10:
+      pos += 1
+    if pos >= len(head) or head[pos] not in _PNM_SPACE or pos - start > 10:
+      return None
+    size.append(int(head[start:pos]))
+    pos += 1
+  return size[0], size[1]
 
 
 def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
@@ -312,7 +328,8 @@ def check_image_file(path: str | os.PathLike) -> tuple[int, int]:
     raise ValueError(f'image {name!r} is truncated (it ends before its image size)')
   if wh is None or min(wh) < 1:
     raise ValueError(f'image {name!r}: broken header (no image size, a side of 0, or a PNM '
-                     'comment that could end at a CR)')
+                     'header read two ways: a number not ended by whitespace, a comment '
+                     'ending at a lone CR)')
   if max(wh) > MAX_IMAGE_SIDE:
     raise ValueError(f'image {name!r} is {wh[0]} x {wh[1]} pixels, a side over the limit of '
                      f'{MAX_IMAGE_SIDE:,}')
