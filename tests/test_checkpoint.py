@@ -101,6 +101,13 @@ def test_missing_unexpected_and_mismatched_keys_are_listed(small):
     checkpoint.from_torch_state_dict(odd, template, 'odd.safetensors')
   assert f'coarse_matching.final_proj.weight: checkpoint ({d}, {d}, 3, 3)' in str(err.value)
   assert f'backbone.bn1.bias: checkpoint (2, {bias.size // 2}, 1, 1)' in str(err.value)
+  # Other spellings of a model's variable (`_flax_key` names them the same Flax path) are
+  # unexpected keys, never merged over the real one.
+  for alias, real in (('coarse_matching.final_proj.kernel', 'coarse_matching.final_proj.weight'),
+                      ('backbone.bn1.scale', 'backbone.bn1.weight'),
+                      ('loftr_coarse.layers_3.mlp.2.weight', 'loftr_coarse.layers.3.mlp.2.weight')):
+    with pytest.raises(checkpoint.CheckpointError, match=rf'unexpected keys \(1\): {alias}'):
+      checkpoint.from_torch_state_dict({**state, alias: state[real]}, template, 'alias.ckpt')
 
 
 def test_other_architecture_is_named(fixtures_dir, small):

@@ -490,8 +490,9 @@ def test_zip_directories_are_found_where_torch_finds_them(tmp_path):
   """zipfile reads the directory just before the end records and shifts the members by any
   difference from the offsets written; torch's reader takes the offsets (and the zip64
   locator) as written. A file that the two read as different weights is refused: data
-  before the archive, two directories, two zip64 records. A zip64 end record whose locator
-  names it loads."""
+  before the archive, two directories, two zip64 records, a zip64 locator with no record
+  where zipfile looks, member names that the two read apart (a NUL byte, case). A zip64 end
+  record whose locator names it loads."""
   a, b = (_weights_zip(tmp_path / f'{n}.ckpt', v).read_bytes() for n, v in (('a', 1), ('b', 2)))
   start = zipfile.ZipFile(tmp_path / 'a.ckpt').start_dir
   end = a.rfind(zipfile.stringEndArchive)
@@ -514,6 +515,25 @@ def test_zip_directories_are_found_where_torch_finds_them(tmp_path):
   (tmp_path / 'z64_moved.ckpt').write_bytes(zip64(a[:end], locator_at=start))
   with pytest.raises(checkpoint.CheckpointError, match='its zip64 locator names the record at'):
     checkpoint.read_torch_state_dict(tmp_path / 'z64_moved.ckpt')
+  # A locator with no zip64 record before it (here an entry's comment): zipfile ignores it,
+  # torch follows it.
+  hidden = struct.pack(zipfile.structEndArchive64Locator, zipfile.stringEndArchive64Locator,
+                       0, 0, 1)
+  with pytest.raises(checkpoint.CheckpointError, match='its zip64 locator names the record at 0'):
+    checkpoint.read_torch_state_dict(_zip_of(tmp_path / 'hidden.ckpt', 2, hidden))
+  # Names: zipfile ends one at a NUL byte, torch does not; torch ignores case, zipfile does not.
+  data = bytearray(a)
+  cut = data.index(b'archive/byteorder', start)   # in the directory, not in the local header
+  data[cut + len(b'archive/byteorde')] = 0
+  (tmp_path / 'nul.ckpt').write_bytes(bytes(data))
+  with pytest.raises(checkpoint.CheckpointError, match='has a NUL byte in its name'):
+    checkpoint.read_torch_state_dict(tmp_path / 'nul.ckpt')
+  with zipfile.ZipFile(tmp_path / 'case.ckpt', 'w') as zf:
+    zf.writestr('archive/data.pkl', b'')
+    zf.writestr('archive/DATA.pkl', b'')
+  with pytest.raises(checkpoint.CheckpointError, match="'archive/data.pkl' and 'archive/DATA.pkl' "
+                     'differ only in case'):
+    checkpoint.read_torch_state_dict(tmp_path / 'case.ckpt')
 
 
 def test_names_from_the_file_are_shown_escaped_and_short(tmp_path, small):

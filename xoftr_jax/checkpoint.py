@@ -193,16 +193,14 @@ def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfil
     zf = zipfile.ZipFile(path)
   except Exception as e:  # BadZipFile, struct errors, ... of a broken directory
     raise CheckpointError(f'{path}: broken zip archive ({type(e).__name__}: {e})') from e
-  names = zf.namelist()
-  if len(names) != len(set(names)):
-    seen, dup = set(), None
-    for n in names:
-      if n in seen:
-        dup = n
-        break
-      seen.add(n)
-    zf.close()
-    raise CheckpointError(f'{path}: the member {dup!r} appears twice in the archive')
+  seen = {}
+  for n in zf.namelist():   # torch looks names up ignoring case, zipfile exactly
+    if n.lower() in seen:
+      zf.close()
+      raise CheckpointError(f'{path}: the member {n!r} appears twice in the archive' if
+                            seen[n.lower()] == n else f'{path}: the members {seen[n.lower()]!r} '
+                            f'and {n!r} differ only in case (torch reads names ignoring case)')
+    seen[n.lower()] = n
   return zf
 
 
@@ -229,6 +227,7 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
   if zip64:
     record -= zipfile.sizeEndCentDir64 + zipfile.sizeEndCentDir64Locator
   start = record - dir_size
+  locator_at = end[zipfile._ECD_LOCATION] - zipfile.sizeEndCentDir64Locator
   if start < 0:
     raise CheckpointError(f'{path}: broken zip archive (the directory starts before the file)')
   if start != end[zipfile._ECD_OFFSET]:
@@ -237,14 +236,16 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
                           f'{start:,}: readers would find other members)')
   try:
     with open(path, 'rb') as f:
-      if zip64:
-        f.seek(record + zipfile.sizeEndCentDir64)
-        locator = f.read(zipfile.sizeEndCentDir64Locator)
+      # torch follows a zip64 locator before the end record wherever it points; zipfile
+      # ignores one with no zip64 record just before it (one hidden in an entry's comment).
+      f.seek(max(locator_at, 0))
+      locator = f.read(zipfile.sizeEndCentDir64Locator)
+      if zip64 or locator[:4] == zipfile.stringEndArchive64Locator:
         _, disk, where, disks = struct.unpack(zipfile.structEndArchive64Locator, locator)
-        if (disk, where, disks) != (0, record, 1):
+        if not zip64 or (disk, where, disks) != (0, record, 1):
           raise CheckpointError(f'{path}: broken zip archive (its zip64 locator names the '
-                                f'record at {where:,} of disk {disk} of {disks}, not the one '
-                                f'at {record:,}: readers would find other members)')
+                                f'record at {where:,} of disk {disk} of {disks}, not one at '
+                                f'{record:,} before it: readers would find other members)')
       f.seek(start)
       directory = f.read(dir_size)
   except OSError as e:
@@ -262,6 +263,9 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
       raise CheckpointError(f'{path}: zip directory entry {entries} has a name, extra field or '
                             f'comment of {max(lengths):,} bytes; at most '
                             f'{_MAX_DIRECTORY_FIELD:,} are read')
+    if b'\x00' in directory[pos + header:pos + header + lengths[0]]:   # zipfile ends the name
+      raise CheckpointError(f'{path}: zip directory entry {entries} has a NUL byte in its '
+                            'name (zipfile ends the name there, torch does not)')
     pos += header + sum(lengths)
     entries += 1
     if entries > declared:
@@ -970,7 +974,11 @@ def from_torch_state_dict(state: Mapping[str, np.ndarray], template: Mapping[str
   for name, value in state.items():
     if IGNORED_KEYS.match(name):
       continue
-    key = index.get(name) or _flax_key(name, value)
+    key = index.get(name)
+    if key is None:
+      key = _flax_key(name, value)
+      if key in want or key in loaded:   # another spelling of a model key (`X.kernel` for
+        key = ('unexpected', name)       # `X.weight`, `a_0.b` for `a.0.b`): never merged
     names[key] = name
     loaded[key] = to_flax_layout(np.asarray(value), tuple(want[key].shape) if key in want else ())
   names.update({k: n for n, k in index.items() if k not in names})
