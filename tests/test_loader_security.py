@@ -22,6 +22,7 @@ import zipfile
 from collections import OrderedDict
 
 import cv2
+import ml_dtypes
 import numpy as np
 import pytest
 
@@ -526,7 +527,7 @@ def test_zip_directories_are_found_where_torch_finds_them(tmp_path):
   cut = data.index(b'archive/byteorder', start)   # in the directory, not in the local header
   data[cut + len(b'archive/byteorde')] = 0
   (tmp_path / 'nul.ckpt').write_bytes(bytes(data))
-  with pytest.raises(checkpoint.CheckpointError, match='has a NUL byte in its name'):
+  with pytest.raises(checkpoint.CheckpointError, match='has a NUL or non-ASCII byte in its name'):
     checkpoint.read_torch_state_dict(tmp_path / 'nul.ckpt')
   with zipfile.ZipFile(tmp_path / 'case.ckpt', 'w') as zf:
     zf.writestr('archive/data.pkl', b'')
@@ -534,6 +535,19 @@ def test_zip_directories_are_found_where_torch_finds_them(tmp_path):
   with pytest.raises(checkpoint.CheckpointError, match="'archive/data.pkl' and 'archive/DATA.pkl' "
                      'differ only in case'):
     checkpoint.read_torch_state_dict(tmp_path / 'case.ckpt')
+  with zipfile.ZipFile(tmp_path / 'utf8.ckpt', 'w') as zf:   # zipfile decodes it (cp437 or
+    zf.writestr('archivé/data.pkl', b'')                     # UTF-8 by a flag), torch not
+  with pytest.raises(checkpoint.CheckpointError, match='NUL or non-ASCII byte in its name'):
+    checkpoint.read_torch_state_dict(tmp_path / 'utf8.ckpt')
+  # Records are found as torch finds them: in the first member's folder, ignoring case.
+  entry = lambda key: op_tensor(op_storage(key, 2), 0, (2,), (1,))
+  with zipfile.ZipFile(tmp_path / 'folders.ckpt', 'w') as zf:
+    zf.writestr('archive/DATA.PKL', pickled(op_lightning([('w', entry('0'))])))
+    zf.writestr('archive/Data/0', floats(1, 1))
+    zf.writestr('archive/sub/data.pkl', pickled(op_lightning([('w', entry('1'))])))
+    zf.writestr('archive/sub/data/1', floats(2, 2))
+  np.testing.assert_array_equal(checkpoint.read_torch_state_dict(tmp_path / 'folders.ckpt')['w'],
+                                [1, 1])
 
 
 def test_names_from_the_file_are_shown_escaped_and_short(tmp_path, small):
@@ -704,11 +718,28 @@ def test_archive_level_refusals(tmp_path):
   with zipfile.ZipFile(two, 'w') as zf:
     zf.writestr('a/data.pkl', pickled(op_dict([])))
     zf.writestr('b/data.pkl', pickled(op_dict([])))
-  with pytest.raises(checkpoint.CheckpointError, match='one data.pkl'):
+  with pytest.raises(checkpoint.CheckpointError, match="'b/data.pkl' is outside the archive's folder 'a/'"):
     checkpoint.read_torch_state_dict(two)
-  big_endian = write_ckpt(tmp_path / 'be.ckpt', op_lightning([]), byteorder='big')
-  with pytest.raises(checkpoint.CheckpointError, match='not little-endian'):
-    checkpoint.read_torch_state_dict(big_endian)
+  # torch.save on a big-endian machine: 'big' in the byteorder record (found ignoring case,
+  # as torch finds it), storages big-endian; read swapped, as torch.load reads them.
+  values = {'f': np.array([1.5, -2], np.float32), 'l': np.array([3, -4], np.int64),
+            'b': np.array([0.5, 8], ml_dtypes.bfloat16), 'u': np.array([7, 9], np.uint8)}
+  types = {'f': 'FloatStorage', 'l': 'LongStorage', 'b': 'BFloat16Storage', 'u': 'ByteStorage'}
+  entries = [(k, op_tensor(op_storage(k, 2, types[k]), 0, (2,), (1,))) for k in values]
+  swapped = {k: v.view(f'u{v.itemsize}').astype(f'>u{v.itemsize}').tobytes()
+             for k, v in values.items()}
+  with zipfile.ZipFile(tmp_path / 'be.ckpt', 'w') as zf:
+    zf.writestr('archive/data.pkl', pickled(op_lightning(entries)))
+    zf.writestr('archive/BYTEORDER', 'big')
+    for key, data in swapped.items():
+      zf.writestr(f'archive/data/{key}', data)
+  read = checkpoint.read_torch_state_dict(tmp_path / 'be.ckpt')
+  for key, value in values.items():
+    assert read[key].dtype == value.dtype and read[key].dtype.isnative, key
+    np.testing.assert_array_equal(read[key], value, err_msg=key)
+  odd = write_ckpt(tmp_path / 'odd.ckpt', op_lightning([]), byteorder='middle')
+  with pytest.raises(checkpoint.CheckpointError, match='neither little nor big'):
+    checkpoint.read_torch_state_dict(odd)
   (tmp_path / 'empty.ckpt').write_bytes(b'')
   with pytest.raises(checkpoint.CheckpointError, match='not a torch zip archive'):
     checkpoint.read_torch_state_dict(tmp_path / 'empty.ckpt')

@@ -107,7 +107,8 @@ LEAF_TABLE = {
 }
 # PyTorch keys with no Flax counterpart: the never-used `temperature` of
 # CrossBidirectionalAttention.
-IGNORED_KEYS = re.compile(r'.*\.cross_attn\.temperature$')
+# The official model's two unused temperatures (its fine-level cross attentions' own).
+IGNORED_KEYS = re.compile(r'fine_process\.cross_attn_[mf]\.cross_attn\.temperature$')
 PREFIX = 'matcher.'
 
 _STORAGE_DTYPES = {
@@ -263,9 +264,10 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
       raise CheckpointError(f'{path}: zip directory entry {entries} has a name, extra field or '
                             f'comment of {max(lengths):,} bytes; at most '
                             f'{_MAX_DIRECTORY_FIELD:,} are read')
-    if b'\x00' in directory[pos + header:pos + header + lengths[0]]:   # zipfile ends the name
-      raise CheckpointError(f'{path}: zip directory entry {entries} has a NUL byte in its '
-                            'name (zipfile ends the name there, torch does not)')
+    raw = directory[pos + header:pos + header + lengths[0]]
+    if b'\x00' in raw or not raw.isascii():   # zipfile ends a name at NUL and decodes it as
+      raise CheckpointError(f'{path}: zip directory entry {entries} has a NUL or non-ASCII byte '
+                            'in its name (zipfile and torch would name the member apart)')
     pos += header + sum(lengths)
     entries += 1
     if entries > declared:
@@ -402,17 +404,23 @@ class _Tensor(_Sealed):
   def nbytes(self) -> int:
     return math.prod(self.shape) * self.storage.dtype.itemsize
 
-  def materialize(self, raw: np.ndarray) -> np.ndarray:
-    """A C-contiguous copy out of the storage's bytes `raw` (extent checked at rebuild)."""
+  def materialize(self, raw: np.ndarray, big_endian: bool = False) -> np.ndarray:
+    """A C-contiguous native copy out of the storage's bytes `raw` (extent checked at
+    rebuild), stored little- or big-endian."""
     dtype = self.storage.dtype
     size = dtype.itemsize
     if math.prod(self.shape) == 0:
       return np.zeros(self.shape, dtype)
     # A side of 1 is never stepped along: its stride (any 63-bit int in the file) is moot.
     strides = tuple(s * size if n > 1 else 0 for n, s in zip(self.shape, self.strides))
-    view = np.ndarray(self.shape, dtype=np.uint8 if dtype == np.bool_ else dtype, buffer=raw,
-                      offset=self.offset * size, strides=strides)
-    return (view != 0) if dtype == np.bool_ else np.array(view, copy=True, order='C')
+    swap = big_endian and size > 1   # read as big-endian unsigned ints of the same size
+    stored = np.dtype(f'>u{size}') if swap else np.uint8 if dtype == np.bool_ else dtype
+    view = np.ndarray(self.shape, dtype=stored, buffer=raw, offset=self.offset * size,
+                      strides=strides)
+    if dtype == np.bool_:
+      return view != 0
+    return np.array(view, dtype=f'=u{size}', order='C').view(dtype) if swap else (
+        np.array(view, copy=True, order='C'))
 
   def __repr__(self):
     return f'<tensor {self.shape} of storage {self.storage.key}>'
@@ -477,10 +485,29 @@ _GLOBALS = {
 }
 
 class _Archive:
-  """The storages of a torch zip archive, declared by the pickle's persistent ids."""
+  """A torch zip archive's records, found as torch's reader finds them: under the folder of
+  the archive's first member, names compared ignoring case (member names are ASCII and
+  distinct ignoring case, `_open_zip`); and the storages the pickle's persistent ids declare."""
 
-  def __init__(self, zf: zipfile.ZipFile, prefix: str, limit: int):
-    self.zf, self.prefix, self.limit, self.storages = zf, prefix, limit, {}
+  def __init__(self, zf: zipfile.ZipFile, limit: int):
+    names = zf.namelist()
+    if not names:
+      raise CheckpointError('the archive is empty (no data.pkl)')
+    if '/' not in names[0]:
+      raise CheckpointError(f'the archive\'s first member {shown(names[0])!r} is not in a '
+                            'folder (torch reads the records in the folder of the first member)')
+    folder = names[0].split('/')[0]
+    self.zf, self.prefix, self.limit, self.storages = zf, folder + '/', limit, {}
+    outside = [n for n in names if not n.startswith(self.prefix)]
+    if outside:   # torch.save writes every record in one folder
+      raise CheckpointError(f'the member {shown(outside[0])!r} is outside the archive\'s folder '
+                            f'{shown(self.prefix)!r} (the folder of its first member)')
+    self.members = {n.lower(): n for n in names}
+
+  def record(self, name: str):
+    """The ZipInfo of record `name` (e.g. 'data.pkl'), or None."""
+    found = self.members.get((self.prefix + name).lower())
+    return None if found is None else self.zf.getinfo(found)
 
   def storage(self, pid) -> _Storage:
     if not (type(pid) is tuple and len(pid) == 5 and pid[0] == 'storage'):
@@ -502,11 +529,9 @@ class _Archive:
     if nbytes > self.limit:
       raise CheckpointError(f'storage {key} declares {nbytes:,} bytes, over the '
                             f'{self.limit:,}-byte limit (max_bytes)')
-    name = f'{self.prefix}data/{key}'
-    try:
-      info = self.zf.getinfo(name)
-    except KeyError:
-      raise CheckpointError(f'storage {key} has no member {name!r} in the archive') from None
+    info = self.record(f'data/{key}')
+    if info is None:
+      raise CheckpointError(f'storage {key} has no member {self.prefix}data/{key!r} in the archive')
     _check_member(info, nbytes)
     self.storages[key] = _Storage(key, storage_type.dtype, numel, info, self.limit)
     return self.storages[key]
@@ -701,24 +726,23 @@ def _state_dict_of(obj) -> dict:
 
 
 def _read_torch(zf: zipfile.ZipFile, limit: int) -> dict[str, np.ndarray]:
-  names = zf.namelist()
-  pkl = [n for n in names if n == 'data.pkl' or n.endswith('/data.pkl')]
-  if len(pkl) != 1:
-    raise CheckpointError(f'expected one data.pkl in the archive, found {pkl[:5]}')
-  prefix = pkl[0][:-len('data.pkl')]
-  if prefix + 'byteorder' in names:
-    info = zf.getinfo(prefix + 'byteorder')
-    if info.file_size > 16 or bytes(_read_member(zf, info, info.file_size)) != b'little':
-      raise CheckpointError('the storages are not little-endian')
+  archive = _Archive(zf, limit)
+  info = archive.record('data.pkl')
+  if info is None:
+    raise CheckpointError(f'the archive has no {archive.prefix}data.pkl')
+  order = archive.record('byteorder')   # torch: 'little' or 'big'; little when absent
+  order = b'little' if order is None else (
+      bytes(_read_member(zf, order, order.file_size)) if order.file_size <= 16 else b'?')
+  if order not in (b'little', b'big'):
+    raise CheckpointError(f'the byteorder record is neither little nor big ({shown(order)})')
   if sys.byteorder != 'little':
     raise CheckpointError('torch checkpoints are read on little-endian machines only')
-  info = zf.getinfo(pkl[0])
   most = min(limit // 16, MAX_PICKLE_BYTES)
   if info.file_size > most:
     raise CheckpointError(f'data.pkl is {info.file_size:,} bytes; at most {most:,} are read '
                           '(the official checkpoint\'s is 31 KB)')
   data = _read_member(zf, info, info.file_size).tobytes()
-  obj = _Unpickler(data, _Archive(zf, prefix, limit), limit // 4).load()
+  obj = _Unpickler(data, archive, limit // 4).load()
   del data
   entries = _state_dict_of(obj)
   for key, value in entries.items():
@@ -740,7 +764,7 @@ def _read_torch(zf: zipfile.ZipFile, limit: int) -> dict[str, np.ndarray]:
   for key, storage in storages.items():
     raw = _read_member(zf, storage.info, storage.nbytes)
     for name in views[key]:
-      out[name] = tensors[name].materialize(raw)
+      out[name] = tensors[name].materialize(raw, big_endian=order == b'big')
     del raw
   return {name: out[name] for name in tensors}
 
