@@ -105,9 +105,8 @@ LEAF_TABLE = {
     ('params', 'mask_token_m'): 'mask_token_m',
     ('params', 'mask_token_f'): 'mask_token_f',
 }
-# PyTorch keys with no Flax counterpart: the never-used `temperature` of
-# CrossBidirectionalAttention.
-# The official model's two unused temperatures (its fine-level cross attentions' own).
+# PyTorch keys with no Flax counterpart: the never-used `temperature` of the official
+# model's two fine-level CrossBidirectionalAttention modules (only those keys).
 IGNORED_KEYS = re.compile(r'fine_process\.cross_attn_[mf]\.cross_attn\.temperature$')
 PREFIX = 'matcher.'
 
@@ -264,8 +263,10 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
       raise CheckpointError(f'{path}: zip directory entry {entries} has a name, extra field or '
                             f'comment of {max(lengths):,} bytes; at most '
                             f'{_MAX_DIRECTORY_FIELD:,} are read')
+    # zipfile ends a name at a NUL byte and decodes the rest as cp437 or UTF-8 (by a flag);
+    # torch compares the bytes.
     raw = directory[pos + header:pos + header + lengths[0]]
-    if b'\x00' in raw or not raw.isascii():   # zipfile ends a name at NUL and decodes it as
+    if b'\x00' in raw or not raw.isascii():
       raise CheckpointError(f'{path}: zip directory entry {entries} has a NUL or non-ASCII byte '
                             'in its name (zipfile and torch would name the member apart)')
     pos += header + sum(lengths)
@@ -531,7 +532,8 @@ class _Archive:
                             f'{self.limit:,}-byte limit (max_bytes)')
     info = self.record(f'data/{key}')
     if info is None:
-      raise CheckpointError(f'storage {key} has no member {self.prefix}data/{key!r} in the archive')
+      raise CheckpointError(f'storage {key} has no member {self.prefix + "data/" + key!r} in '
+                            'the archive')
     _check_member(info, nbytes)
     self.storages[key] = _Storage(key, storage_type.dtype, numel, info, self.limit)
     return self.storages[key]
@@ -730,11 +732,12 @@ def _read_torch(zf: zipfile.ZipFile, limit: int) -> dict[str, np.ndarray]:
   info = archive.record('data.pkl')
   if info is None:
     raise CheckpointError(f'the archive has no {archive.prefix}data.pkl')
-  order = archive.record('byteorder')   # torch: 'little' or 'big'; little when absent
-  order = b'little' if order is None else (
-      bytes(_read_member(zf, order, order.file_size)) if order.file_size <= 16 else b'?')
+  record = archive.record('byteorder')   # torch: 'little' or 'big'; little when absent
+  order = b'little' if record is None else (
+      bytes(_read_member(zf, record, record.file_size)) if record.file_size <= 16 else None)
   if order not in (b'little', b'big'):
-    raise CheckpointError(f'the byteorder record is neither little nor big ({shown(order)})')
+    raise CheckpointError('the byteorder record is neither little nor big (' + (
+        shown(order.decode('latin-1')) if order else f'{record.file_size:,} bytes') + ')')
   if sys.byteorder != 'little':
     raise CheckpointError('torch checkpoints are read on little-endian machines only')
   most = min(limit // 16, MAX_PICKLE_BYTES)
