@@ -75,7 +75,7 @@ def test_official_layouts(small):
                                 state['fine_process.conv_merge.2.running_var'])
   # Every checkpoint key is used except the two never-used temperatures.
   n_leaves = len(jax.tree.leaves(v))
-  assert n_leaves == len([k for k in state if not checkpoint.IGNORED_KEYS.match(k)])
+  assert n_leaves == len([k for k in state if not checkpoint.IGNORED_KEYS.fullmatch(k)])
 
 
 def test_missing_unexpected_and_mismatched_keys_are_listed(small):
@@ -108,6 +108,10 @@ def test_missing_unexpected_and_mismatched_keys_are_listed(small):
                       ('loftr_coarse.layers_3.mlp.2.weight', 'loftr_coarse.layers.3.mlp.2.weight')):
     with pytest.raises(checkpoint.CheckpointError, match=rf'unexpected keys \(1\): {alias}'):
       checkpoint.from_torch_state_dict({**state, alias: state[real]}, template, 'alias.ckpt')
+  ignored = 'fine_process.cross_attn_m.cross_attn.temperature'   # only that key is ignored
+  assert ignored in state
+  with pytest.raises(checkpoint.CheckpointError, match=r'unexpected keys \(1\): '):
+    checkpoint.from_torch_state_dict({**state, ignored + '\n': state[ignored]}, template, 'nl')
 
 
 def test_other_architecture_is_named(fixtures_dir, small):

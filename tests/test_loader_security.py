@@ -497,11 +497,19 @@ def test_zip_directories_are_found_where_torch_finds_them(tmp_path):
   a, b = (_weights_zip(tmp_path / f'{n}.ckpt', v).read_bytes() for n, v in (('a', 1), ('b', 2)))
   start = zipfile.ZipFile(tmp_path / 'a.ckpt').start_dir
   end = a.rfind(zipfile.stringEndArchive)
+  # Data before the archive (torch.load reads a file that does not start with a zip member
+  # as a legacy pickle: another set of weights can lead it).
   (tmp_path / 'prepended.ckpt').write_bytes(b'#!prefix\n' + a)
+  with pytest.raises(checkpoint.CheckpointError, match='does not start with a zip member'):
+    checkpoint.read_torch_state_dict(tmp_path / 'prepended.ckpt')
   (tmp_path / 'two.ckpt').write_bytes(a[:end] + b[:end] + a[end:])   # offset: a's directory
-  for name in ('prepended.ckpt', 'two.ckpt'):
-    with pytest.raises(checkpoint.CheckpointError, match='is not where the directory is'):
-      checkpoint.read_torch_state_dict(tmp_path / name)
+  with pytest.raises(checkpoint.CheckpointError, match='is not where the directory is'):
+    checkpoint.read_torch_state_dict(tmp_path / 'two.ckpt')
+  data = bytearray(a)   # fewer members than the end record declares
+  data[end + 8:end + 12] = struct.pack('<HH', 9, 9)
+  (tmp_path / 'count.ckpt').write_bytes(bytes(data))
+  with pytest.raises(checkpoint.CheckpointError, match='holds 3 members, its end record declares 9'):
+    checkpoint.read_torch_state_dict(tmp_path / 'count.ckpt')
 
   def zip64(body: bytes, locator_at=None) -> bytes:
     """`body` (members and directory) with a zip64 end record, its locator, a's end record."""
@@ -744,7 +752,7 @@ def test_archive_level_refusals(tmp_path):
   with pytest.raises(checkpoint.CheckpointError, match='not a torch zip archive'):
     checkpoint.read_torch_state_dict(tmp_path / 'empty.ckpt')
   (tmp_path / 'junk.ckpt').write_bytes(b'PK\x05\x06' + bytes(18))    # an empty directory
-  with pytest.raises(checkpoint.CheckpointError, match='data.pkl'):
+  with pytest.raises(checkpoint.CheckpointError, match='does not start with a zip member'):
     checkpoint.read_torch_state_dict(tmp_path / 'junk.ckpt')
 
 
@@ -757,6 +765,12 @@ def test_state_dict_entries_must_be_tensors(tmp_path):
       checkpoint.read_torch_state_dict(path)
   path = write_ckpt(tmp_path / 'list.ckpt', pickle.EMPTY_LIST)
   with pytest.raises(checkpoint.CheckpointError, match='top-level type list'):
+    checkpoint.read_torch_state_dict(path)
+  grad = op_call(op_global('torch._utils', '_rebuild_tensor_v2'), op_storage('0', 1, 'LongStorage'),
+                 op_int(0), op_tuple(op_int(1)), op_tuple(op_int(1)), pickle.NEWTRUE,
+                 op_ordered_dict())   # requires_grad on int64: torch.load refuses it
+  path = write_ckpt(tmp_path / 'grad.ckpt', op_lightning([('w', grad)]), {'0': bytes(8)})
+  with pytest.raises(checkpoint.CheckpointError, match='unexpected arguments'):
     checkpoint.read_torch_state_dict(path)
 
 

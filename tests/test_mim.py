@@ -166,7 +166,7 @@ def test_official_pretrain_checkpoint_loads_and_round_trips(fixtures_dir):
   state = checkpoint.read_torch_state_dict(path)
   variables = mim.read_weights(path, net)
   flat = traverse_util.flatten_dict(variables)
-  assert len(flat) == len([k for k in state if not checkpoint.IGNORED_KEYS.match(k)])
+  assert len(flat) == len([k for k in state if not checkpoint.IGNORED_KEYS.fullmatch(k)])
   for (collection, *keys), value in flat.items():
     key = checkpoint.torch_key(collection, tuple(keys))
     np.testing.assert_array_equal(checkpoint.to_torch_layout(value, state[key].shape),

@@ -107,7 +107,9 @@ def test_hostile_files_are_refused_before_reading(tmp_path, kwargs, match):
 
 def test_header_forms_are_refused(tmp_path):
   cases = [(b'[1, 2]', 'a JSON list, not an object'), (b'{"w": 1, "w": 2}', "names 'w' twice"),
-           (b'\xff\xfe', 'not JSON'), (b'[' * 100000 + b']' * 100000, 'not JSON')]
+           (b'\xff\xfe', 'not JSON'), (b'[' * 100000 + b']' * 100000, 'not JSON'),
+           (b'{"__metadata__": {"format": 1}}', '__metadata__ is not a map of strings'),
+           (b'{"__metadata__": [1]}', '__metadata__ is not a map of strings')]
   for header, match in cases:
     path = tmp_path / 'f.safetensors'
     path.write_bytes(struct.pack('<Q', len(header)) + header)

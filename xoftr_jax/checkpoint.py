@@ -107,7 +107,7 @@ LEAF_TABLE = {
 }
 # PyTorch keys with no Flax counterpart: the never-used `temperature` of the official
 # model's two fine-level CrossBidirectionalAttention modules (only those keys).
-IGNORED_KEYS = re.compile(r'fine_process\.cross_attn_[mf]\.cross_attn\.temperature$')
+IGNORED_KEYS = re.compile(r'fine_process\.cross_attn_[mf]\.cross_attn\.temperature')   # fullmatch
 PREFIX = 'matcher.'
 
 _STORAGE_DTYPES = {
@@ -180,6 +180,9 @@ def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfil
   _file_size(path, limit, what)
   try:
     with open(path, 'rb') as f:
+      # torch.load (and np.load) take a file for a zip archive by its first bytes, a local
+      # header; zipfile finds one from the end, after any other data (e.g. a legacy pickle).
+      first = f.read(4)
       # The end record zipfile itself reads: number of members and directory size.
       end = zipfile._EndRecData(f)  # pylint: disable=protected-access
   except OSError as e:
@@ -188,6 +191,8 @@ def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfil
     raise CheckpointError(f'{path}: broken zip archive ({type(e).__name__}: {e})') from e
   if end is None:
     raise CheckpointError(f'{path} {not_zip}')
+  if first != zipfile.stringFileHeader:
+    raise CheckpointError(f'{path} {not_zip} (it does not start with a zip member)')
   _check_directory(path, end, limit)
   try:
     zf = zipfile.ZipFile(path)
@@ -274,6 +279,10 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
     if entries > declared:
       raise CheckpointError(f'{path}: the zip directory holds more members than the '
                             f'{declared:,} its end record declares')
+  if entries != declared or end[zipfile._ECD_ENTRIES_THIS_DISK] != declared:
+    raise CheckpointError(f'{path}: the zip directory holds {entries:,} members, its end record '
+                          f'declares {declared:,} ({end[zipfile._ECD_ENTRIES_THIS_DISK]:,} on '
+                          'this disk)')
 
 
 def _check_member(info: zipfile.ZipInfo, nbytes: int | None = None) -> None:
@@ -464,7 +473,8 @@ def _rebuild_tensor(storage, offset, size, stride, requires_grad=False, backward
                           f'are not tuples of at most {_MAX_NDIM} non-negative ints of equal '
                           'length')
   if (type(requires_grad) is not bool or extra or type(backward_hooks) not in (dict, _StateDict)
-      or backward_hooks or metadata not in (None, {})):
+      or backward_hooks or metadata not in (None, {})
+      or requires_grad and storage.dtype.kind != 'f' and storage.dtype != ml_dtypes.bfloat16):
     raise CheckpointError(f'tensor of {storage!r}: unexpected arguments (requires_grad, '
                           'backward hooks, metadata or more)')
   _check_extent(size, storage.dtype.itemsize, storage.limit, f'tensor of {storage!r}')
@@ -782,7 +792,7 @@ def read_torch_state_dict(path, max_bytes: int | None = None) -> dict[str, np.nd
   path, limit = pathlib.Path(path), _limit(max_bytes)
   zf = _open_zip(path, limit, 'checkpoint', (
       'is not a torch zip archive (torch >= 1.6 format). Legacy torch files are not '
-      'supported; re-save it with a recent torch or convert it with tools/convert_weights.py'))
+      'supported; load it with torch and save it again (torch.save writes the zip format)'))
   with zf:
     try:
       return _read_torch(zf, limit)
@@ -831,7 +841,9 @@ def _safetensors_entries(header: bytes, data_size: int, limit: int) -> dict:
     raise CheckpointError(f'the header is not JSON ({type(e).__name__}: {e})') from e
   if not isinstance(table, dict):
     raise CheckpointError(f'the header is a JSON {type(table).__name__}, not an object')
-  table.pop('__metadata__', None)
+  metadata = table.pop('__metadata__', {})
+  if not isinstance(metadata, dict) or not all(type(v) is str for v in metadata.values()):
+    raise CheckpointError('__metadata__ is not a map of strings to strings (as the format says)')
   entries = {}
   for name, info in table.items():
     if not isinstance(info, dict) or set(info) != {'dtype', 'shape', 'data_offsets'}:
@@ -999,7 +1011,7 @@ def from_torch_state_dict(state: Mapping[str, np.ndarray], template: Mapping[str
   index = {torch_key(k[0], k[1:]): k for k in want}
   loaded, names = {}, {}
   for name, value in state.items():
-    if IGNORED_KEYS.match(name):
+    if IGNORED_KEYS.fullmatch(name):
       continue
     key = index.get(name)
     if key is None:
