@@ -291,6 +291,11 @@ _ATTACKS = {
     'append-global': op_global('collections', 'OrderedDict') + op_str('v') + pickle.APPEND,
     'ordered-dict-args': op_call(op_global('collections', 'OrderedDict'), op_str('abc')),
     'counter-args': op_call(op_global('collections', 'Counter'), op_str('abc')),
+    # Counter({'state_dict': A}) with B's keys set after it: torch keeps A; an empty dict in
+    # its place would have left B's keys as a bare state dict.
+    'counter-setitems': op_call(op_global('collections', 'Counter'), op_dict([
+        (op_str('state_dict'), op_dict([]))])) + pickle.MARK + op_str('matcher.w') + op_tensor(
+            op_storage('0', 1), 0, (1,), (1,)) + pickle.SETITEMS,
     'rebuild-extra-args': op_call(op_global('torch._utils', '_rebuild_tensor_v2'),
                                   op_storage('0', 1), op_int(0), op_tuple(op_int(1)),
                                   op_tuple(op_int(1)), pickle.NEWFALSE, op_ordered_dict(),

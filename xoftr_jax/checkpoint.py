@@ -451,10 +451,21 @@ def _ordered_dict(*args):
                         'with string or int keys')
 
 
+class _Counter(_Sealed):
+  """What `collections.Counter(d)` builds: an opaque value, not a dict (a MultiStepLR's
+  milestones, never read). Not a dict, so it is never taken for a checkpoint or a state
+  dict, and SETITEM(S) on it is refused: torch keeps `d` (a Counter({'state_dict': A})
+  with B's keys set after it is A to torch), which an empty dict here would have dropped."""
+  __slots__ = ()
+
+  def __repr__(self):
+    return '<Counter>'
+
+
 def _counter(*args):
-  """`collections.Counter` (a MultiStepLR's milestones): an empty dict, its argument unread."""
+  """`collections.Counter` (a MultiStepLR's milestones): `_Counter`, its argument unread."""
   if not args or (len(args) == 1 and type(args[0]) in (dict, _StateDict)):
-    return {}
+    return _Counter()
   raise CheckpointError('Counter is called with arguments other than () or a dict')
 
 
@@ -564,8 +575,8 @@ class _Unpickler:
   the allowed globals (`_GLOBALS`) and binary persistent ids (storages of `archive`).
 
   Every value it makes is charged to `budget` bytes when made, so memo references, DUP and
-  calls cost what they make however often they are reused (`Counter(d)` makes an empty
-  dict: its contents, a scheduler's milestones, are not read). Dict keys are strings or
+  calls cost what they make however often they are reused (`Counter(d)` makes an opaque
+  `_Counter`: its contents, a scheduler's milestones, are not read). Dict keys are strings or
   64-bit ints, so no tuple or other container is ever hashed; BUILD is accepted only to set
   the `_metadata` of an OrderedDict, and dropped; nothing of the file is ever walked whole,
   compared or printed (errors use `shown`). Time and memory are linear in the stream.
