@@ -253,16 +253,17 @@ def _pnm_size(head: bytes):
   while len(size) < 2:
     while pos < len(head) and not 0x30 <= head[pos] <= 0x39:
       if head[pos] == 0x23:                                      # '#': a comment
-        ends = [k for k in (head.find(b'\n', pos), head.find(b'\r', pos)) if k >= 0]
-        if not ends or head[min(ends)] == 0x0D and head[min(ends) + 1:min(ends) + 2] != b'\n':
+        end = min((k for k in (head.find(b'\n', pos), head.find(b'\r', pos)) if k >= 0),
+                  default=None)
+        if end is None or head[end] == 0x0D and head[end + 1:end + 2] != b'\n':
           return None
-        pos = min(ends) + 1
+        pos = end + 1
       elif head[pos] in _PNM_SPACE:
         pos += 1
       else:
         return None
     start = pos
-    while pos < len(head) and 0x30 <= head[pos] <= 0x39 and pos - start <= 10:
+    while pos < len(head) and 0x30 <= head[pos] <= 0x39:
       pos += 1
     if pos >= len(head) or head[pos] not in _PNM_SPACE or pos - start > 10:
       return None
