@@ -66,6 +66,13 @@ def get_config():
   model.fine = ml_collections.ConfigDict()
   model.fine.dsmax_temperature = 0.1
   model.fine.thr = 0.1
+  # Per-pair gate (not in the official model; 0 = off, the official behaviour):
+  # a pair keeps its final matches only if at least `pair_min_matches` of them
+  # have a fine confidence over `pair_thr`; otherwise it has none. A
+  # per-match threshold cannot both keep a warped pair's matches and drop an
+  # unrelated pair's (docs/model_card.md); this decides per pair.
+  model.fine.pair_thr = 0.5
+  model.fine.pair_min_matches = 0
   model.fine.mlp_hidden_dim_coef = 2
   model.fine.nhead_fine_level = 8
   model.fine.nhead_medium_level = 7

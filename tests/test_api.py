@@ -1,10 +1,12 @@
 """Python API and CLI: pre-processing, coordinates, bad input, and the CLI against the fixture."""
+import copy
+
 import cv2
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from xoftr_jax import api, cli, config_utils, model as model_lib
+from xoftr_jax import api, cli, config_utils, fine_matching as fm, model as model_lib
 from xoftr_testing import weights
 
 
@@ -164,6 +166,37 @@ def test_keypoints_are_in_original_pixels(small_matcher):
     assert kp[:, 0].max() <= 199.5 and kp[:, 1].max() <= 149.5 and kp.min() >= -0.5
   # The model saw 96x72 (x 200/96 in x, 150/72 in y): coordinates reach beyond the model's size.
   assert res['keypoints0'][:, 0].max() > 96
+
+
+def test_pair_gate_counts_confident_matches_per_pair():
+  valid = jnp.array([[True, True, True, False], [True, True, False, False]])
+  conf = jnp.array([[0.9, 0.6, 0.2, 0.95], [0.9, 0.5, 0.0, 0.0]])
+  gated = fm.pair_gate(valid, conf, 0.5, 2)
+  # Pair 0: two valid matches over 0.5 (the invalid 0.95 is not counted): kept whole, 0.2
+  # included; pair 1: one over 0.5 (0.5 itself is not over it): none.
+  np.testing.assert_array_equal(gated, [[True, True, True, False], [False] * 4])
+  np.testing.assert_array_equal(fm.pair_gate(valid, conf, 0.5, 0), valid)
+
+
+def test_matcher_applies_the_pair_gate(small_matcher):
+  """The configured gate in the compiled model: a pair with exactly `pair_min_matches`
+  confident matches keeps all of its matches, with one more required it has none."""
+  img0, img1 = textured(150, 200, 3), textured(150, 200, 3)
+  config = copy.deepcopy(small_matcher.config)
+  config.model.match_coarse.thr = 0.0
+  plain = api.Matcher(small_matcher.variables, config).match(img0, img1)
+  assert len(plain['confidence']) > 3
+  thr = float(np.median(plain['confidence']))
+  confident = int(np.sum(plain['confidence'] > thr))
+  config.model.fine.pair_thr = thr
+  for need, kept in ((confident, len(plain['confidence'])), (confident + 1, 0)):
+    config.model.fine.pair_min_matches = need
+    res = api.Matcher(small_matcher.variables, config).match(img0, img1)
+    assert len(res['confidence']) == kept
+    if kept:
+      np.testing.assert_array_equal(res['keypoints0'], plain['keypoints0'])
+  with pytest.raises(ValueError, match='model.fine.pair_min_matches'):
+    config_utils.apply_overrides(config, {'model.fine.pair_min_matches': -1})
 
 
 def test_cli_bad_weights_say_where_weights_come_from(tmp_path, capsys):

@@ -322,6 +322,8 @@ def _matcher(args):
   from xoftr_jax import api  # pylint: disable=import-outside-toplevel
   options = {'preprocess.resize': args.resize, 'model.match_coarse.thr': args.coarse_threshold,
              'model.fine.thr': args.fine_threshold,
+             'model.fine.pair_min_matches': args.pair_min_matches,
+             'model.fine.pair_thr': args.pair_threshold,
              'model.match_coarse.max_matches': args.max_matches}
   return api.Matcher.from_checkpoint(args.weights, args.config,
                                      {k: v for k, v in options.items() if v is not None})
@@ -439,9 +441,13 @@ def _help_defaults() -> dict:
   except (OSError, ValueError, KeyError):   # an incomplete install: the error comes at load
     shipped = None
   keys = {'resize': ('preprocess', 'resize'), 'coarse': ('model', 'match_coarse', 'thr'),
-          'fine': ('model', 'fine', 'thr'), 'max_matches': ('model', 'match_coarse', 'max_matches')}
+          'fine': ('model', 'fine', 'thr'), 'max_matches': ('model', 'match_coarse', 'max_matches'),
+          'pair_min': ('model', 'fine', 'pair_min_matches'), 'pair_thr': ('model', 'fine', 'pair_thr')}
   def value(config, path):
+    # A key the stored config predates reads as today's default (config_utils.on_defaults).
     for key in path:
+      if key not in config:
+        return value(official, path)
       config = config[key]
     return config
   return {name: (f'default: the config stored with the weights, {value(shipped, path)} for the '
@@ -464,6 +470,11 @@ def _add_model_options(p: argparse.ArgumentParser, defaults: dict) -> None:
                  help=f"coarse confidence threshold in [0, 1] ({defaults['coarse']})")
   p.add_argument('--fine-threshold', type=unit_flag(),
                  help=f"fine confidence threshold in [0, 1] ({defaults['fine']})")
+  p.add_argument('--pair-min-matches', type=int_flag(0, config_utils.MAX_MATCHES),
+                 help='per-pair gate: a pair keeps its matches only if at least this many have '
+                 f"a fine confidence over --pair-threshold; 0: off ({defaults['pair_min']})")
+  p.add_argument('--pair-threshold', type=unit_flag(),
+                 help=f"the per-pair gate's confidence in [0, 1] ({defaults['pair_thr']})")
   p.add_argument('--max-matches', type=int_flag(1, config_utils.MAX_MATCHES),
                  help=f'coarse match slots per pair, 1 to {config_utils.MAX_MATCHES}, clamped '
                  f"to the candidates an image pair can have ({defaults['max_matches']})")

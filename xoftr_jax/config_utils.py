@@ -278,6 +278,8 @@ _RULES = {
     'model.match_coarse.row_chunk': (_int_in(0, MAX_CHUNK), f'an integer in [0, {MAX_CHUNK}]'),
     'model.fine.dsmax_temperature': (_real_in(1e-3, 100), _TEMPERATURE),
     'model.fine.thr': (_real_in(0, 1), 'a number in [0, 1]'),
+    'model.fine.pair_thr': (_real_in(0, 1), 'a number in [0, 1]'),
+    'model.fine.pair_min_matches': (_int_in(0, MAX_MATCHES), f'an integer in [0, {MAX_MATCHES}]'),
     'model.fine.mlp_hidden_dim_coef': (_int_in(1, 16), 'an integer in [1, 16]'),
     'model.fine.nhead_fine_level': (_int_in(1, 64), 'an integer in [1, 64]'),
     'model.fine.nhead_medium_level': (_int_in(1, 64), 'an integer in [1, 64]'),

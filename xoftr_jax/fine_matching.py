@@ -134,6 +134,19 @@ class FineSubMatching(nn.Module):
                        grid(token0) + sub[:, :2], grid(token1) + sub[:, 2:], raw)
 
 
+def pair_gate(valid: jax.Array, confidence: jax.Array, thr: float, min_matches: int) -> jax.Array:
+  """valid, confidence `[B, K]` final matches -> `[B, K]`: a pair keeps its matches
+  only if at least `min_matches` of them have a confidence over `thr` (0: no gate).
+
+  Not in the official model: a per-pair decision for pairs that do not overlap
+  (docs/model_card.md, "per-pair gate").
+  """
+  if not min_matches:
+    return valid
+  confident = jnp.sum(valid & (confidence > thr), axis=1, keepdims=True)
+  return valid & (confident >= min_matches)
+
+
 # ------------------------------------------------------------------ keypoints
 #
 # As the official code, the ratios of image0 serve both images:

@@ -315,7 +315,9 @@ class XoFTR(SharedStages):
     kp0 = fm.keypoints(fine.offset0, coarse.i_ids, w0c, ratios, window, s0)
     kp1 = fm.keypoints(fine.offset1, coarse.j_ids, w1c, ratios, window, s1)
     xy0, xy1 = cm.cell_to_xy(coarse.i_ids, w0c), cm.cell_to_xy(coarse.j_ids, w1c)
-    valid = coarse.valid & fine.keep
+    fine_config = self.config.fine  # configs written before the gate have none: off.
+    valid = fm.pair_gate(coarse.valid & fine.keep, fine.confidence,
+                         fine_config.get('pair_thr', 0.5), fine_config.get('pair_min_matches', 0))
     return XoFTROutput(
         keypoints0=jnp.where(valid[..., None], kp0, 0.0),
         keypoints1=jnp.where(valid[..., None], kp1, 0.0),
