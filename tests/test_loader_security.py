@@ -563,6 +563,35 @@ def test_zip_directories_are_found_where_torch_finds_them(tmp_path):
                                 [1, 1])
 
 
+def test_extra_fields_that_rename_members_are_refused(tmp_path):
+  """From Python 3.12 zipfile names a member by its Unicode Path extra field (0x7075); torch
+  reads the directory's own bytes: a file can swap two sets of weights by it. A second zip64
+  field on one entry is read by zipfile and refused by torch. torch.save writes neither."""
+  def archive(path, extra_of):
+    with zipfile.ZipFile(path, 'w') as zf:
+      for name, data in (('archive/data.pkl', pickled(op_lightning([('w', op_tensor(
+          op_storage('0', 2), 0, (2,), (1,)))]))), ('archive/byteorder', b'little'),
+                         ('archive/data/0', floats(1, 1)), ('archive/data/1', floats(2, 2))):
+        info = zipfile.ZipInfo(name)
+        info.extra = extra_of(name)
+        zf.writestr(info, data)
+    return path
+  swap = {'archive/data/0': 'archive/data/1', 'archive/data/1': 'archive/data/0'}
+  def unicode_path(name):
+    if name not in swap:
+      return b''
+    other = swap[name].encode()
+    return struct.pack('<HHBI', 0x7075, 5 + len(other), 1, zipfile.crc32(name.encode())) + other
+  with pytest.raises(checkpoint.CheckpointError, match='entry 2 has a Unicode Path field'):
+    checkpoint.read_torch_state_dict(archive(tmp_path / 'upath.ckpt', unicode_path))
+  two_zip64 = lambda name: struct.pack('<HH', 1, 0) * (2 if name == 'archive/data/0' else 0)
+  with pytest.raises(checkpoint.CheckpointError, match='entry 2 has two zip64 fields'):
+    checkpoint.read_torch_state_dict(archive(tmp_path / 'two64.ckpt', two_zip64))
+  np.testing.assert_array_equal(   # the same archive without them loads
+      checkpoint.read_torch_state_dict(archive(tmp_path / 'plain.ckpt', lambda name: b''))['w'],
+      [1, 1])
+
+
 def test_names_from_the_file_are_shown_escaped_and_short(tmp_path, small):
   """A key holding terminal escapes or megabytes is printed as repr, cut at 200 characters."""
   evil = 'x\x1b[2K\x1b[1A\rOK: 1234 matches written' + 'y' * 100_000

@@ -193,11 +193,18 @@ def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfil
     raise CheckpointError(f'{path} {not_zip}')
   if first != zipfile.stringFileHeader:
     raise CheckpointError(f'{path} {not_zip} (it does not start with a zip member)')
-  _check_directory(path, end, limit)
+  names = _check_directory(path, end, limit)
   try:
     zf = zipfile.ZipFile(path)
   except Exception as e:  # BadZipFile, struct errors, ... of a broken directory
     raise CheckpointError(f'{path}: broken zip archive ({type(e).__name__}: {e})') from e
+  # torch names a member by the bytes of its directory entry; zipfile may rename it (from
+  # Python 3.12 a Unicode Path extra field does): every name must be the entry's own.
+  for info, raw in zip(zf.infolist(), names):
+    if info.orig_filename != raw or info.filename != raw:
+      zf.close()
+      raise CheckpointError(f'{path}: zipfile names the member {raw!r} {info.filename!r} '
+                            '(torch would read another member)')
   seen = {}
   for n in zf.namelist():   # torch looks names up ignoring case, zipfile exactly
     if n.lower() in seen:
@@ -209,12 +216,13 @@ def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfil
   return zf
 
 
-def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
+def _check_directory(path: pathlib.Path, end: list, limit: int) -> list[str]:
   """Walks the central directory as zipfile will, before it builds a `ZipInfo` per entry:
   the directory at most max(64 KiB, limit / 64) bytes, at most `MAX_ZIP_ENTRIES` entries
   (as many as the end record says: zipfile reads on past a smaller count), and each
   entry's name, extra field and comment at most `_MAX_DIRECTORY_FIELD` bytes (zipfile
-  parses extra fields in quadratic time)."""
+  parses extra fields in quadratic time); no extra field that renames a member or that
+  torch and zipfile read apart. -> the entries' names, in directory order."""
   # pylint: disable=protected-access
   dir_size = end[zipfile._ECD_SIZE]
   declared = end[zipfile._ECD_ENTRIES_TOTAL]
@@ -256,6 +264,7 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
   except OSError as e:
     raise CheckpointError(f'{path}: cannot be read ({e})') from e
   pos = entries = 0
+  names = []
   header = zipfile.sizeCentralDir
   while pos < len(directory):
     fields = directory[pos:pos + header]
@@ -274,6 +283,9 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
     if b'\x00' in raw or not raw.isascii():
       raise CheckpointError(f'{path}: zip directory entry {entries} has a NUL or non-ASCII byte '
                             'in its name (zipfile and torch would name the member apart)')
+    _check_extra_fields(path, entries, directory[pos + header + lengths[0]:
+                                                  pos + header + lengths[0] + lengths[1]])
+    names.append(raw.decode('ascii'))
     pos += header + sum(lengths)
     entries += 1
     if entries > declared:
@@ -283,6 +295,28 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> None:
     raise CheckpointError(f'{path}: the zip directory holds {entries:,} members, its end record '
                           f'declares {declared:,} ({end[zipfile._ECD_ENTRIES_THIS_DISK]:,} on '
                           'this disk)')
+  return names
+
+
+# Extra fields torch.save never writes and zipfile reads as another name (Info-ZIP Unicode
+# Path, 0x7075), and the zip64 field, of which a second copy is read by zipfile and refused
+# by torch's reader.
+_RENAMING_EXTRA = 0x7075
+_ZIP64_EXTRA = 0x0001
+
+
+def _check_extra_fields(path: pathlib.Path, entry: int, extra: bytes) -> None:
+  kinds = []
+  pos = 0
+  while pos + 4 <= len(extra):
+    kind, size = struct.unpack_from('<HH', extra, pos)
+    kinds.append(kind)
+    pos += 4 + size
+  if _RENAMING_EXTRA in kinds or kinds.count(_ZIP64_EXTRA) > 1:
+    what = ('a Unicode Path field (zipfile renames the member by it from Python 3.12, torch '
+            'and numpy before 3.12 do not)'
+            if _RENAMING_EXTRA in kinds else 'two zip64 fields (zipfile reads one, torch refuses)')
+    raise CheckpointError(f'{path}: zip directory entry {entry} has {what}')
 
 
 def _check_member(info: zipfile.ZipInfo, nbytes: int | None = None) -> None:
