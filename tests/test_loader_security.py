@@ -587,9 +587,20 @@ def test_extra_fields_that_rename_members_are_refused(tmp_path):
   two_zip64 = lambda name: struct.pack('<HH', 1, 0) * (2 if name == 'archive/data/0' else 0)
   with pytest.raises(checkpoint.CheckpointError, match='entry 2 has two zip64 fields'):
     checkpoint.read_torch_state_dict(archive(tmp_path / 'two64.ckpt', two_zip64))
-  np.testing.assert_array_equal(   # the same archive without them loads
-      checkpoint.read_torch_state_dict(archive(tmp_path / 'plain.ckpt', lambda name: b''))['w'],
-      [1, 1])
+  plain = archive(tmp_path / 'plain.ckpt', lambda name: b'')
+  np.testing.assert_array_equal(checkpoint.read_torch_state_dict(plain)['w'], [1, 1])
+  # Disks: torch's reader refuses a multi-disk archive and a masked directory; zipfile reads both.
+  data = plain.read_bytes()
+  end = data.rfind(zipfile.stringEndArchive)
+  entry = data.index(zipfile.stringCentralDir)
+  for name, at, value, match in (('disks', end + 4, 2, r'end records name disks \(2, 0, 2, 0\)'),
+                                 ('entry_disk', entry + 34, 5, 'entry 0 is on disk 5'),
+                                 ('masked', entry + 8, 0x2000, r'masked directory \(flag 0x2000\)')):
+    patched = bytearray(data)
+    patched[at:at + 2] = struct.pack('<H', value)
+    (tmp_path / f'{name}.ckpt').write_bytes(bytes(patched))
+    with pytest.raises(checkpoint.CheckpointError, match=match):
+      checkpoint.read_torch_state_dict(tmp_path / f'{name}.ckpt')
 
 
 def test_names_from_the_file_are_shown_escaped_and_short(tmp_path, small):

@@ -259,10 +259,18 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> list[str]:
           raise CheckpointError(f'{path}: broken zip archive (its zip64 locator names the '
                                 f'record at {where:,} of disk {disk} of {disks}, not one at '
                                 f'{record:,} before it: readers would find other members)')
+      f.seek(end[zipfile._ECD_LOCATION] + 4)
+      disks = struct.unpack('<HH', f.read(4)) + (end[zipfile._ECD_DISK_NUMBER],
+                                                 end[zipfile._ECD_DISK_START])
       f.seek(start)
       directory = f.read(dir_size)
   except OSError as e:
     raise CheckpointError(f'{path}: cannot be read ({e})') from e
+  # torch's reader refuses a multi-disk archive (zipfile reads it), and a directory entry on
+  # another disk than 0 or with a masked directory (flag 0x2000) at least sometimes: refused.
+  if any(disks):
+    raise CheckpointError(f'{path}: a multi-disk zip archive (its end records name disks '
+                          f'{disks}); one disk only is read')
   pos = entries = 0
   names = []
   header = zipfile.sizeCentralDir
@@ -286,6 +294,10 @@ def _check_directory(path: pathlib.Path, end: list, limit: int) -> list[str]:
     _check_extra_fields(path, entries, directory[pos + header + lengths[0]:
                                                   pos + header + lengths[0] + lengths[1]])
     names.append(raw.decode('ascii'))
+    if record[zipfile._CD_DISK_NUMBER_START] or record[zipfile._CD_FLAG_BITS] & 0x2000:
+      raise CheckpointError(f'{path}: zip directory entry {entries} is on disk '
+                            f'{record[zipfile._CD_DISK_NUMBER_START]} or has a masked directory '
+                            '(flag 0x2000), which torch.save never writes')
     pos += header + sum(lengths)
     entries += 1
     if entries > declared:
@@ -315,7 +327,8 @@ def _check_extra_fields(path: pathlib.Path, entry: int, extra: bytes) -> None:
   if _RENAMING_EXTRA in kinds or kinds.count(_ZIP64_EXTRA) > 1:
     what = ('a Unicode Path field (zipfile renames the member by it from Python 3.12, torch '
             'and numpy before 3.12 do not)'
-            if _RENAMING_EXTRA in kinds else 'two zip64 fields (zipfile reads one, torch refuses)')
+            if _RENAMING_EXTRA in kinds else 'two zip64 fields (zipfile reads the first, torch '
+            "refuses the file)")
     raise CheckpointError(f'{path}: zip directory entry {entry} has {what}')
 
 
