@@ -179,24 +179,31 @@ def test_pair_gate_counts_confident_matches_per_pair():
 
 
 def test_matcher_applies_the_pair_gate(small_matcher):
-  """The configured gate in the compiled model: a pair with exactly `pair_min_matches`
-  confident matches keeps all of its matches, with one more required it has none."""
-  img0, img1 = textured(150, 200, 3), textured(150, 200, 3)
+  """The configured gate in the compiled model, per pair of a batch: a pair with exactly
+  `pair_min_matches` confident matches keeps all of its matches, one with fewer has none;
+  the official fallback match (no window passed the fine threshold) is not a confident one."""
+  pairs = [(textured(150, 200, seed), textured(150, 200, seed)) for seed in (3, 4)]
   config = copy.deepcopy(small_matcher.config)
   config.model.match_coarse.thr = 0.0
-  plain = api.Matcher(small_matcher.variables, config).match(img0, img1)
-  assert len(plain['confidence']) > 3
-  thr = float(np.median(plain['confidence']))
-  confident = int(np.sum(plain['confidence'] > thr))
-  config.model.fine.pair_thr = thr
-  for need, kept in ((confident, len(plain['confidence'])), (confident + 1, 0)):
-    config.model.fine.pair_min_matches = need
-    res = api.Matcher(small_matcher.variables, config).match(img0, img1)
-    assert len(res['confidence']) == kept
-    if kept:
-      np.testing.assert_array_equal(res['keypoints0'], plain['keypoints0'])
+  plain = api.Matcher(small_matcher.variables, config).match_batch(pairs, batch_size=2)
+  thr = float(np.median(plain[0]['confidence']))
+  confident = [int(np.sum(p['confidence'] > thr)) for p in plain]
+  assert confident[0] != confident[1] and min(confident) > 0
+  config.model.fine.pair_thr, config.model.fine.pair_min_matches = thr, max(confident)
+  gated = api.Matcher(small_matcher.variables, config).match_batch(pairs, batch_size=2)
+  for p, g, count in zip(plain, gated, confident):
+    if count == max(confident):
+      np.testing.assert_array_equal(g['keypoints0'], p['keypoints0'])
+    else:
+      assert len(g['confidence']) == 0
+  config.model.fine.thr = 1.0          # nothing passes: the official fallback, one match
+  config.model.fine.pair_min_matches = 0
+  assert len(api.Matcher(small_matcher.variables, config).match(*pairs[0])['confidence']) == 1
+  config.model.fine.pair_min_matches = 1
+  assert len(api.Matcher(small_matcher.variables, config).match(*pairs[0])['confidence']) == 0
   with pytest.raises(ValueError, match='model.fine.pair_min_matches'):
     config_utils.apply_overrides(config, {'model.fine.pair_min_matches': -1})
+  assert config_utils.on_defaults({'model': {'fine': {'thr': 0.2}}}).model.fine.pair_min_matches == 0
 
 
 def test_cli_bad_weights_say_where_weights_come_from(tmp_path, capsys):

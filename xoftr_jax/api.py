@@ -58,7 +58,8 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from xoftr_jax import checkpoint, config_utils, model as model_lib, pretrained, runtime
+from xoftr_jax import checkpoint, config_utils, fine_matching, model as model_lib, pretrained
+from xoftr_jax import runtime
 from xoftr_jax.data import io
 
 log = logging.getLogger(__name__)
@@ -416,12 +417,17 @@ class Matcher:
             'once per Matcher; each result has num_overflow)',
             overflow, self.config.model.match_coarse.max_matches)
         self._overflow_warned = True
-      kp0, kp1 = kp0s[b][valid], kp1s[b][valid]
+      kp0, kp1, conf = kp0s[b][valid], kp1s[b][valid], confs[b][valid]
       keep = inside(kp0, pair.shapes[0]) & inside(kp1, pair.shapes[1])
       if not keep.all():
         log.debug('%d matches with a keypoint outside its image dropped', int((~keep).sum()))
-      yield pair.index, {'keypoints0': kp0[keep], 'keypoints1': kp1[keep],
-                         'confidence': confs[b][valid][keep], 'num_overflow': np.int64(overflow)}
+      # The model gated on its matches before this drop; the pair's result must pass too.
+      gated = fine_matching.pair_gate(keep, conf, *model_lib.gate_settings(self.config.model),
+                                      xp=np)
+      if keep.any() and not gated.any():
+        log.debug('a pair gated out: fewer than pair_min_matches confident matches in its image')
+      yield pair.index, {'keypoints0': kp0[gated], 'keypoints1': kp1[gated],
+                         'confidence': conf[gated], 'num_overflow': np.int64(overflow)}
 
   def match_iter(self, pairs, batch_size: int = 8):
     """Matches `(image0, image1)` pairs (paths or arrays) -> yields `(index, result)` as

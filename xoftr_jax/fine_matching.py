@@ -15,7 +15,8 @@ class FineMatches:
 
   conf_matrix: `[M, WW, WW]` window dual-softmax product; token0/token1: token
   index of the match in each window (`ky * W + kx`); confidence; keep: the
-  window passed the fine threshold (or is the official fallback); offset0/1
+  window passed the fine threshold (or is the official fallback); fallback: it is
+  the official fallback (no window passed); offset0/1
   `[M, 2]`: (x, y) of the match relative to the window's top-left token, in
   1/2-scale pixels, including the sub-pixel refinement (`tanh * 0.5`);
   subpixel_raw `[M, 4]`: the sub-pixel MLP output before `tanh`.
@@ -25,6 +26,7 @@ class FineMatches:
   token1: jax.Array
   confidence: jax.Array
   keep: jax.Array
+  fallback: jax.Array
   offset0: jax.Array
   offset1: jax.Array
   subpixel_raw: jax.Array
@@ -130,20 +132,21 @@ class FineSubMatching(nn.Module):
     raw = subpixel_mlp(pair)
     sub = jnp.tanh(raw) * 0.5
     grid = lambda t: jnp.stack([t % self.window, t // self.window], -1).astype(jnp.float32)
-    return FineMatches(conf, token0, token1, best_conf, keep,
+    return FineMatches(conf, token0, token1, best_conf, keep, is_fb,
                        grid(token0) + sub[:, :2], grid(token1) + sub[:, 2:], raw)
 
 
-def pair_gate(valid: jax.Array, confidence: jax.Array, thr: float, min_matches: int) -> jax.Array:
-  """valid, confidence `[B, K]` final matches -> `[B, K]`: a pair keeps its matches
+def pair_gate(valid, confidence, thr: float, min_matches: int, xp=jnp):
+  """valid, confidence `[..., K]` final matches -> `[..., K]`: a pair keeps its matches
   only if at least `min_matches` of them have a confidence over `thr` (0: no gate).
+  `xp`: jax.numpy in the model, numpy where the API re-counts after dropping matches.
 
   Not in the official model: a per-pair decision for pairs that do not overlap
-  (docs/model_card.md, "per-pair gate").
+  (docs/model_card.md, "The per-pair gate").
   """
   if not min_matches:
     return valid
-  confident = jnp.sum(valid & (confidence > thr), axis=1, keepdims=True)
+  confident = xp.sum(valid & (confidence > thr), axis=-1, keepdims=True)
   return valid & (confident >= min_matches)
 
 
