@@ -45,6 +45,14 @@ Variants (`--config configs/xoftr_tiny_general.py:<variant>`, `VARIANTS`):
   python tools/convert_weights.py runs/general_scratch general.npz \\
       --set preprocess.pad_square=True --set model.match_coarse.border_rm=0 \\
       --set model.fine.thr=0.05
+
+The shipped default (xoftr_jax/weights/xoftr_small_general.npz) is 'small_mim' at
+step 6000, with the inference settings chosen on the train split (docs/model_card.md):
+
+  python tools/convert_weights.py runs/general_small xoftr_small_general.npz --step 6000 \\
+      --set preprocess.pad_square=True --set model.match_coarse.border_rm=0 \\
+      --set model.fine.thr=0.2 --set model.fine.pair_thr=0.5 \\
+      --set model.fine.pair_min_matches=20
 """
 import ml_collections
 

@@ -1,6 +1,8 @@
 """The shipped weights: checksum, default loading, and real matching on the demo pair."""
 import shutil
 
+import cv2
+
 import numpy as np
 import pytest
 
@@ -8,8 +10,9 @@ from xoftr_jax import api, checkpoint, cli, demo, pretrained
 from xoftr_testing.weights import random_variables
 
 # Mean corner error (px, on the 741 x 500 photo) that the shipped weights must reach on the demo
-# pair: they reach 6.0 px there (7000-step weights, seed 2); random weights give no usable estimate (docs/model_card.md).
-MAX_CORNER_ERROR = 10.0
+# pair: they reach 1.2 px there (seed 2; 1.5-2.5 px at seeds 0, 1, 3); random weights give no
+# usable estimate (docs/model_card.md).
+MAX_CORNER_ERROR = 5.0
 
 
 @pytest.fixture(scope='module')
@@ -42,11 +45,38 @@ def test_corrupt_or_missing_file_is_refused(tmp_path, monkeypatch):
 
 
 def test_default_loading_uses_the_stored_config(shipped):
-  assert tuple(shipped.config.model.resnet.block_dims) == (16, 28, 32)
+  assert pretrained.DEFAULT == 'xoftr_small_general'
+  assert tuple(shipped.config.model.resnet.block_dims) == (32, 56, 64)
   assert shipped.config.preprocess.resize == 320
-  # The inference settings chosen after training (docs/model_card.md), not the official 2 and 0.1.
-  assert (shipped.config.model.match_coarse.border_rm, shipped.config.model.fine.thr) == (0, 0.05)
+  # The inference settings chosen on the train split (docs/model_card.md), not the official
+  # border 2, fine threshold 0.1 and no gate.
+  m = shipped.config.model
+  assert (m.match_coarse.border_rm, m.fine.thr, m.fine.pair_thr, m.fine.pair_min_matches) == (
+      0, 0.2, 0.5, 20)
   assert shipped.config.preprocess.pad_square and shipped.bucket == 0
+
+
+def test_the_earlier_weights_still_ship():
+  """`xoftr_tiny_roadscene` (stage 1) stays loadable by name: configs/xoftr_tiny_general.py
+  starts its fine-tuning arms from it."""
+  path = pretrained.path('xoftr_tiny_roadscene')
+  matcher = api.Matcher.from_checkpoint(path)
+  assert tuple(matcher.config.model.resnet.block_dims) == (16, 28, 32)
+  assert matcher.config.model.fine.pair_min_matches == 0      # stored before the gate: off
+
+
+def test_unrelated_and_featureless_pairs_get_no_matches(shipped, data_dir):
+  """The per-pair gate: a RoadScene visible image against an unrelated infrared one, and
+  against a flat-ish noise image, return nothing; the aligned pair returns matches."""
+  from xoftr_jax.evaluation import homography_benchmark as bench
+  pairs = bench.RoadScenePairs(data_dir / 'roadscene', 'train', max_pairs=12)
+  visible, infrared = pairs.load(0)
+  assert len(shipped.match(visible, infrared)['confidence']) > 100
+  _, unrelated = pairs.load(bench.unrelated_partner(0, len(pairs.names)))
+  assert len(shipped.match(visible, unrelated)['confidence']) == 0
+  noise = cv2.GaussianBlur(np.random.default_rng(0).integers(0, 255, visible.shape[:2], np.uint8),
+                           (0, 0), 3)
+  assert len(shipped.match(visible, noise)['confidence']) == 0
 
 
 def test_square_padding_feeds_the_model_as_training_does(shipped):
@@ -81,7 +111,7 @@ def test_overrides_apply_to_the_stored_config_and_the_file_is_parsed_once(shippe
                                                    'model.match_coarse.thr': 0.5})
   assert len(reads) == 1
   assert matcher.config.preprocess.resize == 256 and matcher.config.model.match_coarse.thr == 0.5
-  assert tuple(matcher.config.model.resnet.block_dims) == (16, 28, 32)
+  assert tuple(matcher.config.model.resnet.block_dims) == (32, 56, 64)
   assert shipped.config.preprocess.resize == 320   # the stored config itself is untouched
   with pytest.raises(ValueError, match='unknown config key'):
     api.Matcher.from_checkpoint(overrides={'preprocess.size': 256})

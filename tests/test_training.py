@@ -335,6 +335,11 @@ STEP_COMPARED = {'model.match_coarse.thr': 1.0, 'loss.sub_weight': 1.0,
                  'train_precision.compute_dtype': 'float32'}
 
 
+# The shipped weights of the smoke config's architecture (the tiny model): real matches at a
+# tiny model's compile cost.
+TINY_WEIGHTS = 'xoftr_tiny_roadscene'
+
+
 @pytest.fixture(scope='module')
 def shipped_steps(pairs):
   """The shipped weights, three batches of 4, and three float32 update steps (the step
@@ -348,7 +353,7 @@ def shipped_steps(pairs):
   from xoftr_jax import pretrained, training
   config = smoke_config(pairs, batch_size=4, **STEP_COMPARED)
   net, _ = training.build_model(config)
-  variables = checkpoint.read_weights(pretrained.path(), model_lib.variable_shapes(net))
+  variables = checkpoint.read_weights(pretrained.path(TINY_WEIGHTS), model_lib.variable_shapes(net))
   tx, _ = optimizer.build_optimizer(config.optim, 4, 10)
   start = training.TrainState(step=jnp.zeros((), jnp.int32), params=variables['params'],
                               batch_stats=variables['batch_stats'],
@@ -446,7 +451,7 @@ def test_evaluation_in_size_buckets_equals_one_pair_at_a_time(tmp_path):
   src = config.data.val.sources.roadscene
   src.num_test, src.pad, src.homographies_per_pair = 4, False, 2
   net = model_lib.build(config)
-  variables = checkpoint.read_weights(pretrained.path(), model_lib.variable_shapes(net))
+  variables = checkpoint.read_weights(pretrained.path(TINY_WEIGHTS), model_lib.variable_shapes(net))
   runs = {}
   for name, (batch_size, bucket) in {'bucketed': (4, 64), 'one_by_one': (1, 0)}.items():
     config.eval.batch_size, config.eval.bucket = batch_size, bucket

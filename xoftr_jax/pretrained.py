@@ -2,8 +2,9 @@
 
 `path()` is what `Matcher.from_checkpoint(None)` and the CLI without
 `--weights` load. The model card (configuration, data, training, evaluation,
-limits) is docs/model_card.md; configs/xoftr_tiny_roadscene.py reproduces the
-training.
+limits) is docs/model_card.md; configs/xoftr_tiny_general.py:small_mim (after
+configs/xoftr_tiny_mim.py:small) reproduces the default's training,
+configs/xoftr_tiny_roadscene.py the earlier file's.
 """
 from __future__ import annotations
 
@@ -25,13 +26,19 @@ class ShippedWeights:
 
 
 SHIPPED = {
+    'xoftr_small_general': ShippedWeights(
+        filename='xoftr_small_general.npz',
+        sha256='4d80eb9e6d61b1690c816d4a4a5a9e4c6c2e7c3bb5197df9052b2fab4b106fdc',
+        summary='small XoFTR (0.79 M parameters), MIM-pretrained, then trained on a broad '
+                'geometry family with negatives (RoadScene train split, pseudo-thermal and '
+                'METU-VisTIR images), 320 px, per-pair gate; docs/model_card.md'),
     'xoftr_tiny_roadscene': ShippedWeights(
         filename='xoftr_tiny_roadscene.npz',
         sha256='190543dc21c32a73183fc41b80899da6bf472a40f256c785c4ba37fbd7227ede',
         summary='tiny XoFTR (0.18 M parameters) trained from scratch on the RoadScene train split '
                 'and pseudo-thermal visible images, 320 px; docs/model_card.md'),
 }
-DEFAULT = 'xoftr_tiny_roadscene'
+DEFAULT = 'xoftr_small_general'
 
 
 def sha256(path: str | pathlib.Path) -> str:
