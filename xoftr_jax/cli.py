@@ -442,7 +442,8 @@ def _help_defaults() -> dict:
     shipped = None
   keys = {'resize': ('preprocess', 'resize'), 'coarse': ('model', 'match_coarse', 'thr'),
           'fine': ('model', 'fine', 'thr'), 'max_matches': ('model', 'match_coarse', 'max_matches'),
-          'pair_min': ('model', 'fine', 'pair_min_matches'), 'pair_thr': ('model', 'fine', 'pair_thr')}
+          'pair_min': ('model', 'fine', 'pair_min_matches'),
+          'pair_thr': ('model', 'fine', 'pair_thr')}
   def value(config, path):
     # A key the stored config predates reads as today's default (config_utils.on_defaults).
     for key in path:
