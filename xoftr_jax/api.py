@@ -422,8 +422,8 @@ class Matcher:
       if not keep.all():
         log.debug('%d matches with a keypoint outside its image dropped', int((~keep).sum()))
       # The model gated on its matches before this drop; the pair's result must pass too.
-      gated = fine_matching.pair_gate(keep, conf, *model_lib.gate_settings(self.config.model),
-                                      xp=np)
+      fine = self.config.model.fine
+      gated = fine_matching.pair_gate(keep, conf, fine.pair_thr, fine.pair_min_matches, xp=np)
       if keep.any() and not gated.any():
         log.debug('a pair gated out: fewer than pair_min_matches confident matches in its image')
       yield pair.index, {'keypoints0': kp0[gated], 'keypoints1': kp1[gated],

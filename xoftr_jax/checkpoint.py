@@ -198,16 +198,15 @@ def _open_zip(path: pathlib.Path, limit: int, what: str, not_zip: str) -> zipfil
     zf = zipfile.ZipFile(path)
   except Exception as e:  # BadZipFile, struct errors, ... of a broken directory
     raise CheckpointError(f'{path}: broken zip archive ({type(e).__name__}: {e})') from e
-  # torch names a member by the bytes of its directory entry; zipfile may rename it (from
-  # Python 3.12 a Unicode Path extra field does): every name must be the entry's own.
-  for info, raw in zip(zf.infolist(), names):
-    if info.orig_filename != raw or info.filename != raw:
-      zf.close()
-      raise CheckpointError(f'{path}: zipfile names the member {raw!r} {info.filename!r} '
-                            '(torch would read another member)')
   seen = {}
-  for n in zf.namelist():   # torch looks names up ignoring case, zipfile exactly
-    if n.lower() in seen:
+  for info, n in zip(zf.infolist(), names):
+    # torch names a member by the bytes of its directory entry; zipfile may rename it (from
+    # Python 3.12 a Unicode Path extra field does): every name must be the entry's own.
+    if info.orig_filename != n or info.filename != n:
+      zf.close()
+      raise CheckpointError(f'{path}: zipfile names the member {n!r} {info.filename!r} '
+                            '(torch would read another member)')
+    if n.lower() in seen:   # torch looks names up ignoring case, zipfile exactly
       zf.close()
       raise CheckpointError(f'{path}: the member {n!r} appears twice in the archive' if
                             seen[n.lower()] == n else f'{path}: the members {seen[n.lower()]!r} '

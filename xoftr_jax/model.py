@@ -79,12 +79,6 @@ def check_inputs(image0, image1, mask0, mask1, coarse_stride: int):
                        f'W/{coarse_stride}], got {tuple(mask.shape)}')
 
 
-def gate_settings(model_config) -> tuple[float, int]:
-  """(pair_thr, pair_min_matches) of the per-pair gate; a config written before it: off."""
-  fine = model_config.fine
-  return fine.get('pair_thr', 0.5), fine.get('pair_min_matches', 0)
-
-
 def valid_region(image: jax.Array, size: jax.Array) -> jax.Array:
   """`[B, H, W, 1]` bool: True in the top-left `size [B, 2]` (h, w) of each image."""
   size = jnp.asarray(size)
@@ -321,10 +315,9 @@ class XoFTR(SharedStages):
     kp0 = fm.keypoints(fine.offset0, coarse.i_ids, w0c, ratios, window, s0)
     kp1 = fm.keypoints(fine.offset1, coarse.j_ids, w1c, ratios, window, s1)
     xy0, xy1 = cm.cell_to_xy(coarse.i_ids, w0c), cm.cell_to_xy(coarse.j_ids, w1c)
-    # The per-pair gate (off in configs written before it); the official fallback match
-    # (no window passed) counts as no confident match.
+    # The per-pair gate; the official fallback match (no window passed) is not a confident one.
     valid = fm.pair_gate(coarse.valid & fine.keep, jnp.where(fine.fallback, 0.0, fine.confidence),
-                         *gate_settings(self.config))
+                         self.config.fine.pair_thr, self.config.fine.pair_min_matches)
     return XoFTROutput(
         keypoints0=jnp.where(valid[..., None], kp0, 0.0),
         keypoints1=jnp.where(valid[..., None], kp1, 0.0),
