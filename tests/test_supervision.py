@@ -149,6 +149,7 @@ def _numpy_homography_gt(hs, scale, mask0, mask1, h_img, w_img, stride):
       target = np.round(warped / (stride * scale[b])).astype(int)
       inside = ((target >= 0) & (target < [wc, hc])).all(1)
       index = np.where(valid & inside, target[:, 0] + target[:, 1] * wc, 0)
+      index = np.where(masks[1 - direction][b][index], index, 0)   # no target in the padding
       for src in np.nonzero(index)[0]:
         if direction == 0:
           conf[b, src, index[src]] = True
@@ -168,9 +169,11 @@ def test_homography_coarse_gt_matches_numpy(small_config):
   np.testing.assert_array_equal(conf, expected)
   assert conf[0].sum() > 50 and conf[1].sum() > 50
   assert int(out['spv_num_gt']) == expected.sum()
+  for b in range(2):
+    assert not conf[b][~mask0[b].ravel()].any() and not conf[b][:, ~mask1[b].ravel()].any()
   # The official trick (padded cells placed at (0, 0)) would give every padded
   # cell of image0 the match of the corner (0, 0); the homography warp drops
-  # them (padded cells can still be the *target* of a real cell, weight 0).
+  # them, as sources and as targets.
   corner = np.round(homography.apply(hs[1], np.zeros((1, 2)))[0] / 8)
   corner_cell = int(corner[0] + corner[1] * mask1.shape[2])
   padded_rows = ~mask0[1].ravel()

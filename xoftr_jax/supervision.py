@@ -217,7 +217,8 @@ class HomographyWarp:
     back. extent0/1: `[B, 2]` (width, height) of each image in original pixels
     (input size times scale, padding included, like the official check against
     the padded depth map). A warped point is valid when it maps in front of the
-    horizon (w > 0) and strictly inside the destination, `0 < x < width - 1`.
+    horizon (w > 0) and strictly inside the destination, `0 < x < width - 1`;
+    `compute_supervision_coarse` also drops a point whose nearest cell is padding.
   Points mapping through the horizon come back as NaN (they never match).
   padded_cells_invalid: True (default): coarse cells in the padding never
     produce ground truth (the official trick of placing them at (0, 0) relies
@@ -371,6 +372,13 @@ def compute_supervision_coarse(batch, config, warp=None):
 
   nearest1 = _nearest_cell(_divide(w_pt0_i, scale1), w1, h1)       # [B, L]
   nearest0 = _nearest_cell(_divide(w_pt1_i, scale0), w0, h0)       # [B, S]
+  if isinstance(warp, HomographyWarp) and warp.padded_cells_invalid and 'mask0' in batch:
+    # A homography maps points into the other image's padding as well, where a depth map
+    # is 0 (so the official depth check never lands there): such a point has no
+    # correspondence. Without this, cells whose warp lands in the padding were positives
+    # that the model's masked scores can never reach (not official: it has no homography).
+    nearest1 = jnp.where(jnp.take_along_axis(mask1, nearest1, axis=1), nearest1, 0)
+    nearest0 = jnp.where(jnp.take_along_axis(mask0, nearest0, axis=1), nearest0, 0)
   cells0, cells1 = jnp.arange(h0 * w0), jnp.arange(h1 * w1)
   conf_gt = (((nearest1[:, :, None] == cells1) & (nearest1 != 0)[:, :, None]) |
              ((nearest0[:, None, :] == cells0[:, None]) &
