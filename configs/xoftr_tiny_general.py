@@ -35,6 +35,10 @@ Variants (`--config configs/xoftr_tiny_general.py:<variant>`, `VARIANTS`):
   `MIM_RUN_SMALL`): the same data, schedule and steps as 'mim', so the two arms differ
   in width only (docs/model_card.md: the tiny arm's loss stopped falling and its zoomed
   view stayed at chance under twice the zoom share).
+* small_hard: the shipped default fine-tuned on the cases an independent check found it
+  fails (docs/model_card.md, "Known limits"): rotations up to 50 degrees, milder zooms,
+  hard negatives (two disjoint windows of one scene), zoomed windows of both images as
+  positives; 2000 steps at the shipped step's lr.
 
   python train.py --config configs/xoftr_tiny_general.py:scratch --workdir runs/general_scratch
   python train.py --config configs/xoftr_tiny_mim.py --workdir runs/mim_tiny
@@ -42,6 +46,7 @@ Variants (`--config configs/xoftr_tiny_general.py:<variant>`, `VARIANTS`):
   python train.py --config configs/xoftr_tiny_general.py:mim_zoom --workdir runs/general_zoom
   python train.py --config configs/xoftr_tiny_mim.py:small --workdir runs/mim_small
   python train.py --config configs/xoftr_tiny_general.py:small_mim --workdir runs/general_small
+  python train.py --config configs/xoftr_tiny_general.py:small_hard --workdir runs/general_hard
   python tools/convert_weights.py runs/general_scratch general.npz \\
       --set preprocess.pad_square=True --set model.match_coarse.border_rm=0 \\
       --set model.fine.thr=0.05
@@ -63,10 +68,12 @@ SIZE = xoftr_tiny_roadscene.SIZE
 _NO_ROTATION = dict(rotation_deg=(0.0, 0.0))
 
 
-def _geometry(paper: float, zoom: tuple[float, float], mild_zoom: float = 0.0) -> dict:
+def _geometry(paper: float, zoom: tuple[float, float], mild_zoom: float = 0.0,
+              rotation: float = 0.0) -> dict:
   """The mixture of homography families: `paper` is the weight of stage 1's family;
   `mild_zoom` > 0 adds two families of that weight each: a 1.15-1.65x zoomed crop of
-  image0 and its inverse (a wider view), rotated up to 12 degrees, with little perspective.
+  image0 and its inverse (a wider view), rotated up to 12 degrees, with little perspective;
+  `rotation` > 0 adds in-plane rotations up to 50 degrees about a point near the centre.
   Weights are relative (the sampler normalises them)."""
   rest = (1.0 - paper) / 0.8
   mild = dict(log_scale=True, perspective=(-0.04, 0.04), rotation_deg=(-12.0, 12.0),
@@ -85,6 +92,10 @@ def _geometry(paper: float, zoom: tuple[float, float], mild_zoom: float = 0.0) -
       **({'zoom_in': dict(weight=mild_zoom, scale=(1.15, 1.65), **mild),
           'zoom_out': dict(weight=mild_zoom, scale=(1 / 1.65, 1 / 1.15), **mild)}
          if mild_zoom else {}),
+      **({'rotation': dict(weight=rotation, scale=(0.85, 1.15), log_scale=True,
+                           perspective=(-0.04, 0.04), rotation_deg=(-50.0, 50.0),
+                           anchor0=(0.35, 0.65), anchor1=(0.35, 0.65))}
+         if rotation else {}),
   }
 
 
@@ -121,6 +132,16 @@ MIM_ARM = 'training_state/general_mim'  # the 'mim' arm's kept checkpoint: its s
 # The capacity arm: 'mim' at the small widths, from the small MIM run.
 VARIANTS['small_mim'] = dict(VARIANTS['mim'], model='small')
 MIM_RUN_SMALL = 'runs/mim_small'       # configs/xoftr_tiny_mim.py:small's workdir
+# The hard arm: the shipped default fine-tuned on what an independent check found it fails
+# (docs/model_card.md, "Known limits"): rotations up to 50 degrees (10% of the pairs), milder
+# zooms both ways, and negatives raised to 15%, 40% of them two disjoint windows of one
+# scene (the halves that passed the gate); 15% of the positives are zoomed windows of both
+# images, so a zoomed view is no cue for a negative. A constant lr at the shipped step's
+# (1.25e-4 at batch 4) after a 100-step warm-up, 2000 steps, new draws.
+VARIANTS['small_hard'] = dict(VARIANTS['small_mim'], init='shipped', mild_zoom=0.05,
+                              rotation=0.1, negative_prob=0.15, same_scene_share=0.4,
+                              crop_prob=0.15, canonical_lr=2e-3)
+SHIPPED = 'xoftr_jax/weights/xoftr_small_general.npz'
 
 
 def get_config(variant: str = 'broad'):
@@ -128,9 +149,11 @@ def get_config(variant: str = 'broad'):
     raise ValueError(f'unknown variant {variant!r} of xoftr_tiny_general; '
                      f'choose one of {sorted(VARIANTS)}')
   v = VARIANTS[variant]
-  geometry = _geometry(v['paper'], v['zoom'], v.get('mild_zoom', 0.0))
+  geometry = _geometry(v['paper'], v['zoom'], v.get('mild_zoom', 0.0), v.get('rotation', 0.0))
   augment = dict(geometry=geometry, photometric=True,
-                 thermal_invert_prob=v['thermal_invert_prob'], negative_prob=v['negative_prob'])
+                 thermal_invert_prob=v['thermal_invert_prob'], negative_prob=v['negative_prob'],
+                 same_scene_share=v.get('same_scene_share', 0.0),
+                 crop_prob=v.get('crop_prob', 0.0))
   config = xoftr_tiny_roadscene.get_config()
   small = v.get('model') == 'small'
   if small:
@@ -152,11 +175,15 @@ def get_config(variant: str = 'broad'):
     config.init_from = MIM_ARM
     config.seed, config.total_steps = 2, 3000
     optim.warmup_step, optim.milestones = 100, ()
+  elif v['init'] == 'shipped':
+    config.init_from = SHIPPED
+    config.seed, config.total_steps = 3, 2000
+    optim.warmup_step, optim.milestones = 100, ()
   # 'scratch' and 'mim' keep stage 1's length, warm-up (150 steps) and milestones (18, 21, 42, 57),
   # epochs of 123 steps here: halve at steps 2214, 2583 and 5166.
 
   train = config.data.train
-  train.seed = 68 if v['init'] == 'mim_arm' else 67   # new draws, not the arm's first 3000 again
+  train.seed = {'mim_arm': 68, 'shipped': 69}.get(v['init'], 67)   # new draws for a next phase
   train.sources.metu_thermal = data_presets.image_folder_source(
       f'{SHARED_DATA}/metu_vistir_samples', include='*/*/thermal/*')
   train.sources.metu_thermal.update(augment=None, name='metu_thermal', resize=SIZE)

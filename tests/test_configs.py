@@ -174,6 +174,26 @@ def test_mim_zoom_recipe_starts_from_the_kept_step_4000():
   assert sorted(p.name for p in kept.iterdir()) == ['4000']
 
 
+def test_hard_recipe_fine_tunes_the_shipped_default():
+  """xoftr_tiny_general:small_hard: the shipped file's widths and weights as the start, the
+  hard cases of its model card in every training source, a constant lr."""
+  from xoftr_jax import optimizer
+  from xoftr_jax.configs import xoftr_tiny_general
+  config = xoftr_tiny_general.get_config('small_hard')
+  assert (REPO / config.init_from).is_file()
+  assert config.init_from == 'xoftr_jax/weights/xoftr_small_general.npz'
+  shipped, hard = _flat(config_utils.load_config('xoftr_tiny_general:small_mim')), _flat(config)
+  assert all(hard[k] == v for k, v in shipped.items() if k.startswith('model.'))
+  for source in config.data.train.sources.values():
+    assert source.geometry['rotation']['rotation_deg'] == (-50.0, 50.0)
+    assert (source.negative_prob, source.same_scene_share, source.crop_prob) == (0.15, 0.4, 0.15)
+  lr = optimizer.true_learning_rate(config.optim, config.batch_size)
+  assert abs(lr - 1.25e-4) < 1e-9
+  schedule = optimizer.learning_rate_schedule(config.optim, lr, steps_per_epoch=123)
+  rates = [float(schedule(s)) for s in (100, 1000, config.total_steps - 1)]
+  assert max(rates) == min(rates) and abs(rates[0] - lr) < 0.01 * lr
+
+
 def _flat(config, prefix=''):
   out = {}
   for key, value in config.items():

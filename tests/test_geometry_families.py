@@ -1,6 +1,7 @@
 """Training geometry beyond the paper's family: homography families, photometric changes, negatives."""
 import dataclasses
 
+import cv2
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
@@ -157,6 +158,69 @@ def test_negative_pairs_have_no_ground_truth(small_config):
     sources.PairAugment(negative_prob=1.5)
 
 
+def test_same_scene_negatives_show_disjoint_windows():
+  """Two windows of one zoom, inside the image, split by at least the gap."""
+  for seed in range(200):
+    rng = np.random.default_rng(seed)
+    rects = []
+    for window in sources.disjoint_windows(rng, W, H):
+      corners = homography.apply(np.linalg.inv(window), [[0, 0], [W, H]])
+      assert np.all(corners >= -1e-9) and np.all(corners <= [W + 1e-9, H + 1e-9])
+      rects.append(corners)
+    (a0, a1), (b0, b1) = rects
+    np.testing.assert_allclose(a1 - a0, b1 - b0)
+    zoom = W / (a1 - a0)[0]
+    assert sources.DISJOINT_ZOOM[0] - 1e-9 <= zoom <= sources.DISJOINT_ZOOM[1] + 1e-9
+    gaps = b0 - a1        # the second window is right of or below the first
+    assert np.max(gaps / [W, H]) >= sources.WINDOW_GAP - 1e-9
+
+
+def test_same_scene_negatives_and_cropped_positives(small_config):
+  """Disjoint windows of one image give no ground truth, also through square padding
+  (image0 landscape, so its points may map into image1's bottom padding); a cropped
+  positive shows the same window on both sides."""
+  rng = np.random.default_rng(1)
+  gray = cv2.GaussianBlur((rng.random((96, 144)) * 255).astype(np.uint8), (5, 5), 0)
+  options = sources.ImageOptions(resize=144, df=8, pad=True)
+  same_scene = sources.PairAugment(negative_prob=1.0, same_scene_share=1.0)
+  keys = ('image0', 'image1', 'mask0', 'mask1', 'scale0', 'scale1', 'H_0to1')
+  examples = [sources.homography_example(gray, gray, np.random.default_rng(s),
+                                         homography.HomographyRanges(), options, same_scene)
+              for s in range(8)]
+  assert not np.array_equal(examples[0]['image0'], examples[0]['image1'])
+  batch = {k: jnp.asarray(np.stack([e[k] for e in examples])) for k in keys}
+  assert int(supervision.compute_supervision_coarse(batch, small_config)['spv_num_gt']) == 0
+  identity = homography.HomographyRanges(scale=(1, 1), perspective=(0, 0), rotation_deg=(0, 0))
+  crop = sources.PairAugment(crop_prob=1.0)
+  example = sources.homography_example(gray, gray, np.random.default_rng(3), identity,
+                                       options, crop)
+  plain = sources.homography_example(gray, gray, np.random.default_rng(3), identity, options)
+  np.testing.assert_array_equal(example['image0'], example['image1'])
+  assert not np.array_equal(example['image0'], plain['image0'])
+  one = {k: jnp.asarray(example[k])[None] for k in keys}
+  assert int(supervision.compute_supervision_coarse(one, small_config)['spv_num_gt']) > 50
+  with pytest.raises(ValueError, match='crop_prob'):
+    sources.PairAugment(crop_prob=2.0)
+
+
+def test_no_ground_truth_lands_in_the_padding(small_config):
+  """A homography that moves image1's content up maps image1's cells into image0's
+  bottom padding: those are no positives (the model masks padded cells)."""
+  options = sources.ImageOptions(resize=128, df=8, pad=True)
+  gray = cv2.GaussianBlur((np.random.default_rng(2).random((80, 128)) * 255).astype(np.uint8),
+                          (5, 5), 0)
+  example = sources.homography_example(gray, gray, np.random.default_rng(0),
+                                       homography.HomographyRanges(), options)
+  shift = np.array([[1, 0, 0], [0, 1, -40], [0, 0, 1]], np.float32)   # image0 -> image1: up 40 px
+  batch = {k: jnp.asarray(example[k])[None] for k in ('image0', 'image1', 'mask0', 'mask1',
+                                                       'scale0', 'scale1')}
+  batch['H_0to1'] = jnp.asarray(shift)[None]
+  gt = np.asarray(supervision.compute_supervision_coarse(batch, small_config)['conf_matrix_gt'])[0]
+  mask0, mask1 = (np.asarray(example[k]).reshape(-1) for k in ('mask0', 'mask1'))
+  assert gt.sum() > 20
+  assert not gt[~mask0].any() and not gt[:, ~mask1].any()
+
+
 def test_unmatched_loss_pushes_only_cells_without_correspondence():
   config = ml_collections.ConfigDict({'loss': {'focal_alpha': 0.25, 'focal_gamma': 2.0,
                                                'coarse_weight': 0.5,
@@ -178,7 +242,8 @@ def test_unmatched_loss_pushes_only_cells_without_correspondence():
   np.testing.assert_allclose(masked, expected, rtol=1e-5)
 
 
-@pytest.mark.parametrize('variant', ['broad', 'conservative', 'scratch', 'mim', 'mim_zoom'])
+@pytest.mark.parametrize('variant', ['broad', 'conservative', 'scratch', 'mim', 'mim_zoom',
+                                     'small_hard'])
 def test_general_config_builds_its_sources(data_dir, variant):
   """configs/xoftr_tiny_general.py: every family, augmentation and negative reaches the examples."""
   if not (data_dir / 'roadscene').exists():
@@ -193,8 +258,11 @@ def test_general_config_builds_its_sources(data_dir, variant):
   assert {s.name for s in source.sources} == {'metu_thermal', 'metu_vistir_samples', 'roadscene',
                                               'roadscene_pseudo'}
   first = source.sources[0]
-  assert len(first.families) == (8 if recipe.get('mild_zoom') else 6)
+  assert len(first.families) == (6 + 2 * bool(recipe.get('mild_zoom'))
+                                 + bool(recipe.get('rotation')))
   assert first.pair_augment.negative_prob == recipe['negative_prob']
+  assert first.pair_augment.same_scene_share == recipe.get('same_scene_share', 0.0)
+  assert first.pair_augment.crop_prob == recipe.get('crop_prob', 0.0)
   assert first.pair_augment.photometric is not None
   assert config.loss.coarse_unmatched_weight == recipe['unmatched_weight']
   examples = [source.load(i, np.random.default_rng(i)) for i in range(0, len(source), 40)]

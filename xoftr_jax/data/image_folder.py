@@ -49,7 +49,8 @@ class ImageFolder(sources.Source):
                rotation_range_deg=(-15.0, 15.0), coarse_stride: int = 8, name: str | None = None,
                include: str | None = None, geometry: dict | None = None,
                photometric: bool = False, thermal_invert_prob: float = 0.0,
-               negative_prob: float = 0.0):
+               negative_prob: float = 0.0, same_scene_share: float = 0.0,
+               crop_prob: float = 0.0):
     if augment not in (None, 'pseudo_thermal'):
       raise ValueError(f"ImageFolder augment must be None or 'pseudo_thermal', got {augment!r}")
     self.root = root
@@ -59,7 +60,8 @@ class ImageFolder(sources.Source):
     self.families = sources.homography_families(geometry, scale_range, perspective_range,
                                                 rotation_range_deg)
     self.pair_augment = sources.PairAugment.from_config(photometric, thermal_invert_prob,
-                                                        negative_prob)
+                                                        negative_prob, same_scene_share,
+                                                        crop_prob)
     self.paths = find_images(root, include)
 
   def __len__(self) -> int:

@@ -76,7 +76,8 @@ class AlignedPairs(sources.Source):
                mim_margins: tuple[float, ...] = (0.0, 0.4, 0.0, 0.0),
                pseudo_thermal: bool = False, geometry: dict | None = None,
                photometric: bool = False, thermal_invert_prob: float = 0.0,
-               negative_prob: float = 0.0):
+               negative_prob: float = 0.0, same_scene_share: float = 0.0,
+               crop_prob: float = 0.0):
     if len(folders) != 2:
       raise ValueError(f'folders must name two modalities, got {folders}')
     if homographies_per_pair < 1:
@@ -86,14 +87,15 @@ class AlignedPairs(sources.Source):
     self.families = sources.homography_families(geometry, scale_range, perspective_range,
                                                 rotation_range_deg)
     self.pair_augment = sources.PairAugment.from_config(photometric, thermal_invert_prob,
-                                                        negative_prob)
+                                                        negative_prob, same_scene_share,
+                                                        crop_prob)
     self.homographies_per_pair = homographies_per_pair
     self.random_swap = random_swap
     self.mim = (mim_patch_size, mim_mask_ratio, tuple(mim_margins)) if mim_patch_size else None
     if self.mim and not pad:
       raise ValueError('MIM masks need square padded images: set pad=True')
     if self.mim and self.pair_augment.enabled:
-      raise ValueError('photometric / thermal_invert_prob / negative_prob are for matching, not MIM')
+      raise ValueError('photometric / thermal_invert_prob / negative_prob / crop_prob are for matching, not MIM')
     if self.mim and pseudo_thermal:
       raise ValueError('pseudo_thermal pairs are for matching, not MIM: set one of them')
     self.pseudo_thermal = pseudo_thermal

@@ -228,31 +228,83 @@ class PairAugment:
 
   `photometric`: per-image changes (`augment.PhotometricParams`) before the
   warp, independently on both sides; `thermal_invert_prob`: white-hot <->
-  black-hot on the thermal side; `negative_prob`: share of pairs whose image1
-  is replaced by an unrelated image (`unrelated_share` of them: another pair
-  of the source) or a featureless one, with no correspondence (`H_0to1` maps
-  image0 `NO_OVERLAP_SHIFT` sizes away).
+  black-hot on the thermal side; `negative_prob`: share of pairs with no
+  correspondence. Of those, `same_scene_share` show two disjoint windows of the
+  same aligned pair (`disjoint_windows`: the hard negative of one scene), the rest
+  replace image1 by an unrelated image (`unrelated_share` of them: another pair
+  of the source) or a featureless one (`H_0to1` maps image0 `NO_OVERLAP_SHIFT`
+  sizes away). `crop_prob`: share of the other pairs that first crop both aligned
+  images to the same zoomed window (`CROP_ZOOM`), so a zoomed view is not a cue
+  for a negative.
   """
   photometric: augment_lib.PhotometricParams | None = None
   thermal_invert_prob: float = 0.0
   negative_prob: float = 0.0
   unrelated_share: float = 0.6
+  same_scene_share: float = 0.0
+  crop_prob: float = 0.0
 
   def __post_init__(self):
-    for name in ('thermal_invert_prob', 'negative_prob', 'unrelated_share'):
+    for name in ('thermal_invert_prob', 'negative_prob', 'unrelated_share', 'same_scene_share',
+                 'crop_prob'):
       value = getattr(self, name)
       if not 0.0 <= value <= 1.0:
         raise ValueError(f'{name} must be in [0, 1], got {value}')
 
   @classmethod
   def from_config(cls, photometric: bool = False, thermal_invert_prob: float = 0.0,
-                  negative_prob: float = 0.0) -> 'PairAugment':
+                  negative_prob: float = 0.0, same_scene_share: float = 0.0,
+                  crop_prob: float = 0.0) -> 'PairAugment':
     return cls(augment_lib.PhotometricParams() if photometric else None,
-               float(thermal_invert_prob), float(negative_prob))
+               float(thermal_invert_prob), float(negative_prob),
+               same_scene_share=float(same_scene_share), crop_prob=float(crop_prob))
 
   @property
   def enabled(self) -> bool:
-    return bool(self.photometric or self.thermal_invert_prob or self.negative_prob)
+    return bool(self.photometric or self.thermal_invert_prob or self.negative_prob
+                or self.crop_prob)
+
+
+# Zoom of a window (both sides of a cropped positive, both sides of a same-scene
+# negative): `log_uniform` draws within these bounds. A same-scene negative's windows
+# are at least 2.1x so that two fit side by side with a gap (`WINDOW_GAP` of the image).
+CROP_ZOOM = (1.25, 2.6)
+DISJOINT_ZOOM = (2.1, 2.6)
+WINDOW_GAP = 0.04
+
+
+def _log_uniform(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
+  return float(np.exp(rng.uniform(np.log(bounds[0]), np.log(bounds[1]))))
+
+
+def _window(zoom: float, x0: float, y0: float) -> np.ndarray:
+  """The homography `[3, 3]` that shows the window at (x0, y0) of size 1/zoom of the
+  image, zoomed to the whole canvas (original pixels -> window pixels)."""
+  return np.array([[zoom, 0, -zoom * x0], [0, zoom, -zoom * y0], [0, 0, 1]], np.float64)
+
+
+def random_window(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
+  """A window of zoom `CROP_ZOOM` anywhere inside a `w` x `h` image (`_window`)."""
+  zoom = _log_uniform(rng, CROP_ZOOM)
+  return _window(zoom, rng.uniform(0, w - w / zoom), rng.uniform(0, h - h / zoom))
+
+
+def disjoint_windows(rng: np.random.Generator, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+  """Two windows (`_window`) of one zoom that do not overlap, split along x or y.
+
+  The first is left of (or above) the second, so image0's points map to negative
+  coordinates of image1, never into its bottom/right padding.
+  """
+  zoom = _log_uniform(rng, DISJOINT_ZOOM)
+  size = np.array([w, h], np.float64)
+  axis = int(rng.integers(2))
+  extent = size / zoom
+  gap = WINDOW_GAP * size[axis]
+  first = np.array([rng.uniform(0, size[a] - extent[a]) for a in (0, 1)])
+  second = np.array([rng.uniform(0, size[a] - extent[a]) for a in (0, 1)])
+  first[axis] = rng.uniform(0, size[axis] - 2 * extent[axis] - gap)
+  second[axis] = rng.uniform(first[axis] + extent[axis] + gap, size[axis] - extent[axis])
+  return _window(zoom, *first), _window(zoom, *second)
 
 
 def homography_example(gray0: np.ndarray, gray1: np.ndarray, rng: np.random.Generator,
@@ -284,7 +336,12 @@ def homography_example(gray0: np.ndarray, gray1: np.ndarray, rng: np.random.Gene
     gray0, gray1 = grays
   elif pair_augment.thermal_invert_prob and rng.random() < pair_augment.thermal_invert_prob:
     gray0, gray1 = (255 - gray0, gray1) if thermal_side == 0 else (gray0, 255 - gray1)
-  if negative:
+  if negative and pair_augment.same_scene_share and rng.random() < pair_augment.same_scene_share:
+    window0, window1 = disjoint_windows(rng, w, h)
+    gray0 = homography.warp_image(gray0, window0, w, h)[0]
+    image1 = homography.warp_image(gray1, window1, w, h)[0]
+    h_0to1 = window1 @ np.linalg.inv(window0)
+  elif negative:
     if unrelated is not None and rng.random() < pair_augment.unrelated_share:
       image1 = cv2.resize(unrelated(), (w, h))
     else:
@@ -292,6 +349,9 @@ def homography_example(gray0: np.ndarray, gray1: np.ndarray, rng: np.random.Gene
     shift = NO_OVERLAP_SHIFT * max(w, h)
     h_0to1 = np.array([[1, 0, shift], [0, 1, shift], [0, 0, 1]], np.float64)
   else:
+    if pair_augment.crop_prob and rng.random() < pair_augment.crop_prob:
+      window = random_window(rng, w, h)
+      gray0, gray1 = (homography.warp_image(g, window, w, h)[0] for g in (gray0, gray1))
     h_0to1, _ = homography.sample_mixture(rng, w, h, families)
     image1, _ = homography.warp_image(gray1, h_0to1, w, h)
   example = io.pair_fields(options.prepare(gray0), options.prepare(image1))
