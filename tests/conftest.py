@@ -21,7 +21,7 @@ With `-q` pytest prints one dot per finished test. `XOFTR_TEST_PROFILE=1` adds a
 table of CPU time (user + sys of pytest and the subprocesses it waited for), of
 it pytest's own compile time (tracing, lowering, XLA; wall s), and
 peak RSS per test file (pytest's own, and an upper bound on its largest subprocess's)
-to the summary: the figures the README's Tests section gives. It resets the
+to the summary: the figures of docs/testing.md. It resets the
 process's peak-RSS counter before each test, so a `/usr/bin/time` around such a
 run reports only the last test's peak.
 """
