@@ -12,7 +12,7 @@ it short:
   `python -m pytest -q -m "not slow"` is the quick subset (CI runs them all);
 * XLA's LLVM back end runs unoptimised (FAST_COMPILE, below) unless XLA_FLAGS is set:
   the same HLO programs, compiled faster and run slower, a net gain at test shapes
-  (the whole suite, idle, fresh clone: 0.73x the wall time, 0.67x the CPU time; README).
+  (the whole suite, idle, fresh clone: 0.73x the wall time, 0.67x the CPU time; docs/testing.md).
   The parity checks compile their programs at XLA's default codegen all the same, with
   the model's XLA options (`parity_compiler_options`), what users run: unoptimised, a float32 gradient of the
   MIM step was measured 1.6x its tolerance off on an AMD EPYC (0.16x at the defaults).
