@@ -36,6 +36,7 @@ def test_refuses_code_in_the_pickle(tmp_path, monkeypatch):
   path = tmp_path / 'evil.ckpt'
   with zipfile.ZipFile(path, 'w') as zf:
     zf.writestr('archive/data.pkl', pickle.dumps({'state_dict': {'x': _Evil()}}, protocol=2))
+    zf.writestr('archive/version', '3\n')
   with pytest.raises(checkpoint.CheckpointError, match='refusing to unpickle the global .*system'):
     checkpoint.read_torch_state_dict(path)
   assert not (tmp_path / 'pwned_by_checkpoint').exists()

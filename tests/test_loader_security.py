@@ -90,11 +90,14 @@ def pickled(body: bytes) -> bytes:
   return pickle.PROTO + b'\x02' + body + pickle.STOP
 
 
-def write_ckpt(path, body: bytes, storages=None, raw=False, byteorder='little'):
-  """A torch zip archive: `archive/data.pkl` (`body`, wrapped in PROTO/STOP unless `raw`)
-  and `archive/data/<key>` members (bytes)."""
+def write_ckpt(path, body: bytes, storages=None, raw=False, byteorder='little',
+               records=(('version', b'3\n'),)):
+  """A torch zip archive: `archive/data.pkl` (`body`, wrapped in PROTO/STOP unless `raw`),
+  `records` (name, bytes), the `byteorder` record and `archive/data/<key>` members (bytes)."""
   with zipfile.ZipFile(path, 'w') as zf:
     zf.writestr('archive/data.pkl', body if raw else pickled(body))
+    for name, data in records:
+      zf.writestr(f'archive/{name}', data)
     zf.writestr('archive/byteorder', byteorder)
     for key, data in (storages or {}).items():
       zf.writestr(f'archive/data/{key}', data)
@@ -359,11 +362,54 @@ def test_pickle_stream_is_scanned_before_it_runs(tmp_path, body, match):
     checkpoint.read_torch_state_dict(path)
 
 
+@pytest.mark.parametrize('records, match', [
+    ((), 'no archive/version record'),
+    ((('version', b'99\n'),), "version record is '99\\\\n', not a file format version"),
+    ((('version', b'0\n'),), 'not a file format version torch reads'),
+    ((('version', b'3junk'),), 'not a file format version torch reads'),
+    ((('.data/version', b'11'), ('version', b'3\n')), r'\.data/version record'),   # read first
+    ((('version', b'3\n'), ('.storage_alignment', b'abc')), 'not an integer'),
+    ((('version', b'3\n'), ('constants.pkl', b'')), 'TorchScript archive'),
+])
+def test_torch_records_are_checked_as_torch_checks_them(tmp_path, records, match):
+  """torch's reader refuses a missing or unsupported version (it reads .data/version
+  first), a .storage_alignment that is no integer and a TorchScript archive; so does this one."""
+  body = op_lightning([('w', op_tensor(op_storage('0', 2), 0, (2,), (1,)))])
+  path = write_ckpt(tmp_path / 'records.ckpt', body, {'0': floats(1, 1)}, records=records)
+  with pytest.raises(checkpoint.CheckpointError, match=match):
+    checkpoint.read_torch_state_dict(path)
+  good = write_ckpt(tmp_path / 'good.ckpt', body, {'0': floats(1, 1)},
+                    records=(('.data/version', b'3'), ('version', b'99'),
+                             ('.storage_alignment', b'64')))
+  np.testing.assert_array_equal(checkpoint.read_torch_state_dict(good)['w'], [1, 1])
+
+
+@pytest.mark.parametrize('body', [
+    op_global('collections', 'Ordered\\x44ict') + pickle.EMPTY_TUPLE + pickle.REDUCE,
+    op_str('collections') + op_str('OrderedDict') + pickle.STACK_GLOBAL,
+    pickle.EMPTY_DICT + pickle.MEMOIZE,
+    pickle.SHORT_BINUNICODE + b'\x01a',
+    pickle.LONG4 + struct.pack('<I', 1) + b'\x01',
+    pickle.EMPTY_DICT + pickle.DUP + pickle.POP,
+    pickle.MARK + pickle.DICT,
+    pickle.MARK + pickle.LIST,
+    pickle.dumps({'state_dict': {}}, protocol=4)[2:-1],
+])
+def test_only_what_torchs_weights_only_unpickler_reads(tmp_path, body):
+  """Backslash escapes in a GLOBAL are not decoded (torch compares the raw lines), and the
+  protocol-4 opcodes torch.load(weights_only=True) lacks are refused by name."""
+  path = write_ckpt(tmp_path / 'op.ckpt', body + pickle.STOP, raw=True)
+  with pytest.raises(checkpoint.CheckpointError,
+                     match=r"global 'collections' 'Ordered\\\\x44ict'|is not one that torch.load"):
+    checkpoint.read_torch_state_dict(path)
+
+
 def test_pickle_size_marks_and_archive_records(tmp_path):
   """data.pkl is at most 4 MiB (a 64-MiB stream of MARKs ran 27 s), MARKs are
   charged (a 191-KB one held 2.6x max_bytes), and a multi-disk end record is a named refusal."""
   with zipfile.ZipFile(tmp_path / 'marks.ckpt', 'w', zipfile.ZIP_DEFLATED) as zf:
     zf.writestr('archive/data.pkl', pickle.PROTO + b'\x02' + pickle.MARK * (8 << 20))
+    zf.writestr('archive/version', '3\n')
   with pytest.raises(checkpoint.CheckpointError, match='data.pkl is 8,388,610 bytes; at most 4,194,304'):
     checkpoint.read_torch_state_dict(tmp_path / 'marks.ckpt')
   path = write_ckpt(tmp_path / 'm.ckpt', pickle.PROTO + b'\x02' + pickle.MARK * (3 << 20), raw=True)
@@ -384,11 +430,11 @@ def test_pickle_object_budget(tmp_path):
 
 
 def _counter_copies(calls: int, entries: int) -> bytes:
-  """{'junk': [Counter(d)] * calls} for one memoised dict d of `entries` ints: 5 opcodes a
-  call, each call a full copy of d."""
-  d = pickle.EMPTY_DICT + pickle.BINPUT + b'\x00' + pickle.MARK + b''.join(
-      op_int(i) + pickle.NONE for i in range(entries)) + pickle.SETITEMS + pickle.POP
-  counter = op_global('collections', 'Counter') + pickle.BINPUT + b'\x01' + pickle.POP
+  """{'d': d, 'c': Counter, 'junk': [Counter(d)] * calls} for one memoised dict d of
+  `entries` ints: 5 opcodes a call, each call a full copy of d."""
+  d = op_str('d') + pickle.EMPTY_DICT + pickle.BINPUT + b'\x00' + pickle.MARK + b''.join(
+      op_int(i) + pickle.NONE for i in range(entries)) + pickle.SETITEMS + pickle.SETITEM
+  counter = op_str('c') + op_global('collections', 'Counter') + pickle.BINPUT + b'\x01' + pickle.SETITEM
   copies = pickle.EMPTY_LIST + (pickle.BINGET + b'\x01' + pickle.BINGET + b'\x00'
                                 + pickle.TUPLE1 + pickle.REDUCE + pickle.APPEND) * calls
   return pickle.EMPTY_DICT + d + counter + op_str('junk') + copies + pickle.SETITEM
@@ -397,22 +443,22 @@ def _counter_copies(calls: int, entries: int) -> bytes:
 def _stale_counter_copies(calls: int, entries: int) -> bytes:
   """As `_counter_copies`, the argument tuple (d,) memoised while d is still empty and d
   filled after (a scan that sizes values when made sees an empty argument)."""
-  d = (pickle.EMPTY_DICT + pickle.BINPUT + b'\x00' + pickle.TUPLE1 + pickle.BINPUT + b'\x01'
-       + pickle.POP + pickle.BINGET + b'\x00' + pickle.MARK + b''.join(
-           op_int(i) + pickle.NONE for i in range(entries)) + pickle.SETITEMS + pickle.POP)
-  counter = op_global('collections', 'Counter') + pickle.BINPUT + b'\x02' + pickle.POP
+  args = (op_str('t') + pickle.EMPTY_DICT + pickle.BINPUT + b'\x00' + pickle.TUPLE1
+          + pickle.BINPUT + b'\x01' + pickle.SETITEM)
+  d = op_str('d') + pickle.BINGET + b'\x00' + pickle.MARK + b''.join(
+      op_int(i) + pickle.NONE for i in range(entries)) + pickle.SETITEMS + pickle.SETITEM
+  counter = op_str('c') + op_global('collections', 'Counter') + pickle.BINPUT + b'\x02' + pickle.SETITEM
   copies = pickle.EMPTY_LIST + (pickle.BINGET + b'\x02' + pickle.BINGET + b'\x01'
                                 + pickle.REDUCE + pickle.APPEND) * calls
-  return pickle.EMPTY_DICT + d + counter + op_str('junk') + copies + pickle.SETITEM
+  return pickle.EMPTY_DICT + args + d + counter + op_str('junk') + copies + pickle.SETITEM
 
 
 def _dag_tuple(levels: int) -> bytes:
   """T_k = (T_{k-1}, T_{k-1}): 2**levels objects in `levels` tuples (a hash walks them all)."""
   body = pickle.EMPTY_TUPLE + pickle.BINPUT + b'\x00'
   for k in range(levels):
-    body += pickle.BINGET + bytes([k]) + pickle.DUP + pickle.TUPLE2 + pickle.BINPUT + bytes([k + 1])
-    body += pickle.POP + (pickle.POP if k == 0 else b'')
-  return body + pickle.BINGET + bytes([levels])
+    body += pickle.BINGET + bytes([k]) + pickle.TUPLE2 + pickle.BINPUT + bytes([k + 1])
+  return body
 
 
 @pytest.mark.parametrize('body, max_bytes, match', [
@@ -427,7 +473,6 @@ def _dag_tuple(levels: int) -> bytes:
      'dict key <tuple of 100 items>'),
     # Values may nest deep: nothing walks them (the reader finds no state dict in a tuple).
     (pickle.EMPTY_LIST + pickle.TUPLE1 * 300_000, None, 'no state dict found'),
-    (pickle.LONG4 + struct.pack('<I', 1 << 19) + b'\x01' * (1 << 19), None, 'wider than 64 bits'),
     (op_int(1 << 64), None, 'wider than 64 bits'),
     # Counter(d) would copy d: charged as made, and Counter now makes an empty dict.
     (_counter_copies(200, 2000), 16 * MiB, 'bytes of objects'),
@@ -513,7 +558,7 @@ def test_zip_directories_are_found_where_torch_finds_them(tmp_path):
   data = bytearray(a)   # fewer members than the end record declares
   data[end + 8:end + 12] = struct.pack('<HH', 9, 9)
   (tmp_path / 'count.ckpt').write_bytes(bytes(data))
-  with pytest.raises(checkpoint.CheckpointError, match='holds 3 members, its end record declares 9'):
+  with pytest.raises(checkpoint.CheckpointError, match='holds 4 members, its end record declares 9'):
     checkpoint.read_torch_state_dict(tmp_path / 'count.ckpt')
 
   def zip64(body: bytes, locator_at=None) -> bytes:
@@ -556,6 +601,7 @@ def test_zip_directories_are_found_where_torch_finds_them(tmp_path):
   entry = lambda key: op_tensor(op_storage(key, 2), 0, (2,), (1,))
   with zipfile.ZipFile(tmp_path / 'folders.ckpt', 'w') as zf:
     zf.writestr('archive/DATA.PKL', pickled(op_lightning([('w', entry('0'))])))
+    zf.writestr('archive/Version', '3\n')
     zf.writestr('archive/Data/0', floats(1, 1))
     zf.writestr('archive/sub/data.pkl', pickled(op_lightning([('w', entry('1'))])))
     zf.writestr('archive/sub/data/1', floats(2, 2))
@@ -571,7 +617,8 @@ def test_extra_fields_that_rename_members_are_refused(tmp_path):
     with zipfile.ZipFile(path, 'w') as zf:
       for name, data in (('archive/data.pkl', pickled(op_lightning([('w', op_tensor(
           op_storage('0', 2), 0, (2,), (1,)))]))), ('archive/byteorder', b'little'),
-                         ('archive/data/0', floats(1, 1)), ('archive/data/1', floats(2, 2))):
+                         ('archive/data/0', floats(1, 1)), ('archive/data/1', floats(2, 2)),
+                         ('archive/version', b'3\n')):
         info = zipfile.ZipInfo(name)
         info.extra = extra_of(name)
         zf.writestr(info, data)
@@ -639,6 +686,7 @@ def _bomb_ckpt(path, numel: int, declared: int | None = None):
   with zipfile.ZipFile(path, 'w', zipfile.ZIP_DEFLATED) as zf:
     zf.writestr('archive/data.pkl', pickled(op_lightning(
         [('w', op_tensor(op_storage('0', declared), 0, (declared,), (1,)))])))
+    zf.writestr('archive/version', '3\n')
     with zf.open('archive/data/0', 'w') as f:
       block = bytes(4 * MiB)
       for _ in range(numel * 4 // len(block)):
@@ -783,6 +831,7 @@ def test_archive_level_refusals(tmp_path):
              for k, v in values.items()}
   with zipfile.ZipFile(tmp_path / 'be.ckpt', 'w') as zf:
     zf.writestr('archive/data.pkl', pickled(op_lightning(entries)))
+    zf.writestr('archive/version', '3\n')
     zf.writestr('archive/BYTEORDER', 'big')
     for key, data in swapped.items():
       zf.writestr(f'archive/data/{key}', data)

@@ -6,16 +6,19 @@ torch and without running code from the file, and every size is checked
 before memory is given to it (the README's "Loading untrusted weights" says
 what that promises and what it does not):
 
-* the archive: at most `max_bytes` on disk, its directory walked before zipfile
-  reads it (`_check_directory`: bounded size, at most `MAX_ZIP_ENTRIES` members,
+* the archive: its `version`, `.storage_alignment` and `constants.pkl` records as
+  torch's reader checks them (`_check_torch_records`); at most `max_bytes` on disk, its
+  directory walked before zipfile reads it (`_check_directory`: bounded size, at most
+  `MAX_ZIP_ENTRIES` members,
   1 KiB fields), no duplicate names, no encryption, stored or deflated members only, none
   inflating more than `MAX_INFLATE_RATIO` times; every member is read in
   bounded chunks up to its declared size, which must equal what the pickle
   declares.
 * the pickle: run by the reader's own pickle machine (`_Unpickler`, not
-  `pickle.Unpickler`): only the opcodes of plain data, memo indices in order,
-  64-bit ints, string or int dict keys (no container is ever hashed), every value
-  charged as made within a quarter of `max_bytes`, nothing printed whole.
+  `pickle.Unpickler`): only the opcodes torch's weights-only unpickler runs (plain
+  data, memo indices in order; no protocol-4 opcode), 64-bit ints, string or int dict
+  keys (no container is ever hashed), every value charged as made within a quarter of
+  `max_bytes`, nothing printed whole.
   It resolves only `_rebuild_tensor_v2`, `OrderedDict`, `Counter` (a MultiStepLR's
   milestones) and the float/int/bool storage types, what a Lightning checkpoint
   needs; each to an opaque object (`_Sealed`) that takes no attributes and
@@ -606,12 +609,13 @@ class _Archive:
     return self.storages[key]
 
 
-# Opcodes of plain data, containers, memo, globals, REDUCE/BUILD and binary persistent
-# ids (protocols 2 to 4, what torch.save writes). Not: INST/OBJ/NEWOBJ(_EX),
-# EXT*, text persistent ids, protocol-5 buffers, protocol-0 text opcodes, sets.
-_SCALARS = frozenset({
-    'NONE', 'NEWTRUE', 'NEWFALSE', 'BININT', 'BININT1', 'BININT2', 'LONG1', 'LONG4', 'BINFLOAT',
-    'BINUNICODE', 'SHORT_BINUNICODE', 'BINUNICODE8', 'BINBYTES', 'SHORT_BINBYTES', 'BINBYTES8'})
+# Exactly the opcodes torch.load(weights_only=True)'s unpickler runs (torch.save writes
+# protocol 2), minus what a tensor state dict never needs (NEWOBJ, sets, SHORT_BINSTRING):
+# plain data, containers, memo by index, GLOBAL, REDUCE/BUILD and binary persistent ids.
+# Protocol-4 opcodes (STACK_GLOBAL, MEMOIZE, FRAME, SHORT_BINUNICODE, ...) torch refuses, so
+# a file using them is refused here too.
+_SCALARS = frozenset({'NONE', 'NEWTRUE', 'NEWFALSE', 'BININT', 'BININT1', 'BININT2', 'LONG1',
+                      'BINFLOAT', 'BINUNICODE'})
 _NEW_CONTAINER = {'EMPTY_TUPLE': tuple, 'EMPTY_LIST': list, 'EMPTY_DICT': dict}
 _TUPLE_N = {'TUPLE1': 1, 'TUPLE2': 2, 'TUPLE3': 3}
 
@@ -681,7 +685,7 @@ class _Unpickler:
       for op, arg, pos in pickletools.genops(self.data):
         name = op.name
         if name in _SCALARS:
-          if name in ('LONG1', 'LONG4') and not -_MAX_INDEX - 1 <= arg <= _MAX_INDEX:
+          if name == 'LONG1' and not -_MAX_INDEX - 1 <= arg <= _MAX_INDEX:
             raise CheckpointError(f'pickle int at byte {pos} is wider than 64 bits; refused')
           value = {'NONE': None, 'NEWTRUE': True, 'NEWFALSE': False}.get(name, arg)
           push(value, _VALUE_COST + (4 * len(arg) if type(arg) in (str, bytes) else 0))
@@ -690,8 +694,6 @@ class _Unpickler:
         elif name == 'PROTO':
           if arg > 4:
             raise CheckpointError(f'pickle protocol {arg} (torch writes 2)')
-        elif name == 'FRAME':
-          pass
         elif name == 'STOP':
           if marks or len(stack) != 1:
             raise CheckpointError(f'STOP at byte {pos} leaves {len(stack)} values and '
@@ -700,17 +702,8 @@ class _Unpickler:
         elif name == 'MARK':
           self._charge(_SLOT_COST)
           marks.append(len(stack))
-        elif name == 'POP':
-          if marks and marks[-1] == len(stack):
-            marks.pop()
-          else:
-            pop()
-        elif name == 'POP_MARK':
-          since_mark()
-        elif name == 'DUP':
-          push(top(), _SLOT_COST)
-        elif name in ('BINPUT', 'LONG_BINPUT', 'MEMOIZE'):
-          index = len(memo) if name == 'MEMOIZE' else arg
+        elif name in ('BINPUT', 'LONG_BINPUT'):
+          index = arg
           if index > len(memo):
             raise CheckpointError(f'pickle memo index {index:,} at byte {pos} is out of order')
           if index == len(memo):
@@ -722,9 +715,9 @@ class _Unpickler:
           if arg >= len(memo):
             raise CheckpointError(f'pickle memo index {arg:,} at byte {pos} was never stored')
           push(memo[arg], _SLOT_COST)
-        elif name in ('TUPLE', 'LIST'):
+        elif name == 'TUPLE':
           items = since_mark()
-          push((tuple if name == 'TUPLE' else list)(items), _VALUE_COST + _SLOT_COST * len(items))
+          push(tuple(items), _VALUE_COST + _SLOT_COST * len(items))
         elif name in _TUPLE_N:
           n = _TUPLE_N[name]
           if frame() < n:
@@ -738,22 +731,21 @@ class _Unpickler:
             raise CheckpointError(f'{name} at byte {pos} on {shown(top())}, not a list')
           self._charge(_SLOT_COST * len(items))
           top().extend(items)
-        elif name == 'DICT':
-          items = since_mark()
-          push({})
-          self._set_items(top(), items, pos)
         elif name in ('SETITEM', 'SETITEMS'):
           items = since_mark() if name == 'SETITEMS' else [pop(), pop()][::-1]
           self._set_items(top(), items, pos)
-        elif name in ('GLOBAL', 'STACK_GLOBAL'):
-          if name == 'GLOBAL':
-            module, _, attr = arg.partition(' ')
-          else:
-            attr, module = pop(), pop()
-          found = _GLOBALS.get((module, attr)) if type(module) is type(attr) is str else None
+        elif name == 'GLOBAL':
+          # The two lines as the file holds them, as torch reads them (pickletools' `arg`
+          # decodes backslash escapes, which torch does not).
+          end = self.data.index(b'\n', pos + 1)
+          module = self.data[pos + 1:end].decode('utf-8')
+          attr = self.data[end + 1:self.data.index(b'\n', end + 1)].decode('utf-8')
+          found = _GLOBALS.get((module, attr))
           if found is None:
+            plain = all(re.fullmatch(r'[\w.]{1,200}', x, re.ASCII) for x in (module, attr))
+            named = f'{module}.{attr}' if plain else f'{shown(module)!r} {shown(attr)!r}'
             raise CheckpointError(
-                f'refusing to unpickle the global {shown(module)}.{shown(attr)}. Only '
+                f'refusing to unpickle the global {named}. Only '
                 'tensor state dicts are read (no code from checkpoint files is executed); save '
                 'the weights with torch.save({"state_dict": model.state_dict()}) or convert '
                 'them with tools/convert_weights.py')
@@ -776,8 +768,9 @@ class _Unpickler:
         elif name == 'BINPERSID':
           push(self.archive.storage(pop()))
         else:
-          raise CheckpointError(f'pickle opcode {name} at byte {pos} is not used by tensor '
-                                'checkpoints; refused')
+          raise CheckpointError(f'pickle opcode {name} at byte {pos} is not one that '
+                                'torch.load(weights_only=True) or a tensor state dict uses '
+                                '(torch.save writes protocol 2); refused')
       raise CheckpointError('corrupt pickle (no STOP opcode)')
     except CheckpointError:
       raise
@@ -794,11 +787,43 @@ def _state_dict_of(obj) -> dict:
   return state
 
 
+# The file format versions torch's reader accepts (caffe2 serialize: kMin/kMaxSupported...).
+_TORCH_VERSIONS = range(1, 11)
+
+
+def _check_torch_records(archive: _Archive) -> None:
+  """The records torch's reader checks before it reads the pickle: a `version` (torch reads
+  `.data/version` first) within the versions it supports, a `.storage_alignment`, if any, that
+  is an integer, and no `constants.pkl` (a TorchScript archive, which weights_only refuses)."""
+  if archive.record('constants.pkl') is not None:
+    raise CheckpointError('the archive has a constants.pkl: a TorchScript archive, which '
+                          'torch.load(weights_only=True) refuses')
+  info = archive.record('.data/version') or archive.record('version')
+  if info is None:
+    raise CheckpointError(f'the archive has no {archive.prefix}version record (torch.save '
+                          'writes one; torch refuses an archive without it)')
+  raw = bytes(_read_member(archive.zf, info, info.file_size)) if info.file_size <= 32 else b''
+  found = re.fullmatch(rb'([0-9]{1,2})\n?', raw)
+  if found is None or int(found[1]) not in _TORCH_VERSIONS:
+    raise CheckpointError(f'the archive\'s {info.filename} record is '
+                          f'{shown(raw.decode("latin-1"))}, not a file format version torch '
+                          f'reads ({_TORCH_VERSIONS.start} to {_TORCH_VERSIONS.stop - 1}; '
+                          'torch.save writes 3)')
+  info = archive.record('.storage_alignment')
+  if info is not None:
+    raw = bytes(_read_member(archive.zf, info, info.file_size)) if info.file_size <= 20 else b''
+    if not re.fullmatch(rb'[0-9]{1,20}', raw):
+      raise CheckpointError('the archive\'s .storage_alignment record is '
+                            f'{shown(raw.decode("latin-1"))}, not an integer (torch.save '
+                            'writes 64; torch refuses others)')
+
+
 def _read_torch(zf: zipfile.ZipFile, limit: int) -> dict[str, np.ndarray]:
   archive = _Archive(zf, limit)
   info = archive.record('data.pkl')
   if info is None:
     raise CheckpointError(f'the archive has no {archive.prefix}data.pkl')
+  _check_torch_records(archive)
   record = archive.record('byteorder')   # torch: 'little' or 'big'; little when absent
   order = b'little' if record is None else (
       bytes(_read_member(zf, record, record.file_size)) if record.file_size <= 16 else None)

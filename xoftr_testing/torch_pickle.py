@@ -106,6 +106,7 @@ def torch_save(path, obj, storages: dict | None = None, byteorder: str | None = 
         sys.modules[k] = v
   with zipfile.ZipFile(path, 'w') as zf:
     zf.writestr('archive/data.pkl', buf.getvalue())
+    zf.writestr('archive/version', '3\n')
     if byteorder is not None:
       zf.writestr('archive/byteorder', byteorder)
     for key, array in written.items():
