@@ -37,8 +37,8 @@ Variants (`--config configs/xoftr_tiny_general.py:<variant>`, `VARIANTS`):
   view stayed at chance under twice the zoom share).
 * small_hard: the shipped default fine-tuned on the cases an independent check found it
   fails (docs/model_card.md, "Known limits"): rotations up to 50 degrees, milder zooms,
-  hard negatives (two disjoint windows of one scene), zoomed windows of both images as
-  positives; 2000 steps at the shipped step's lr.
+  crop pairs (overlapping crops as positives, disjoint crops of one scene as hard
+  negatives); 2000 steps at the shipped step's lr.
 
   python train.py --config configs/xoftr_tiny_general.py:scratch --workdir runs/general_scratch
   python train.py --config configs/xoftr_tiny_mim.py --workdir runs/mim_tiny
@@ -133,14 +133,16 @@ MIM_ARM = 'training_state/general_mim'  # the 'mim' arm's kept checkpoint: its s
 VARIANTS['small_mim'] = dict(VARIANTS['mim'], model='small')
 MIM_RUN_SMALL = 'runs/mim_small'       # configs/xoftr_tiny_mim.py:small's workdir
 # The hard arm: the shipped default fine-tuned on what an independent check found it fails
-# (docs/model_card.md, "Known limits"): rotations up to 50 degrees (10% of the pairs), milder
-# zooms both ways, and negatives raised to 15%, 40% of them two disjoint windows of one
-# scene (the halves that passed the gate); 15% of the positives are zoomed windows of both
-# images, so a zoomed view is no cue for a negative. A constant lr at the shipped step's
-# (1.25e-4 at batch 4) after a 100-step warm-up, 2000 steps, new draws.
+# (docs/model_card.md, "Known limits"): rotations up to 50 degrees (family weight 0.2: 15% of
+# the warped pairs), milder zooms both ways, negatives raised to 15%; and 30% of all pairs,
+# drawn apart from the negatives, shown as two crops of one size at native resolution
+# (sources.crop_pair): overlapping crops (a translation of up to 60% of their length) for a
+# positive, and for 80% of the cropped negatives two disjoint crops of one scene (the halves
+# that passed the gate), so the crop layout tells nothing of the class. A constant lr at the
+# shipped step's (1.25e-4 at batch 4) after a 100-step warm-up, 2000 steps, new draws.
 VARIANTS['small_hard'] = dict(VARIANTS['small_mim'], init='shipped', mild_zoom=0.05,
-                              rotation=0.1, negative_prob=0.15, same_scene_share=0.4,
-                              crop_prob=0.15, canonical_lr=2e-3)
+                              rotation=0.2, negative_prob=0.15, crop_prob=0.3,
+                              same_scene_share=0.8, canonical_lr=2e-3)
 SHIPPED = 'xoftr_jax/weights/xoftr_small_general.npz'
 
 
@@ -152,8 +154,8 @@ def get_config(variant: str = 'broad'):
   geometry = _geometry(v['paper'], v['zoom'], v.get('mild_zoom', 0.0), v.get('rotation', 0.0))
   augment = dict(geometry=geometry, photometric=True,
                  thermal_invert_prob=v['thermal_invert_prob'], negative_prob=v['negative_prob'],
-                 same_scene_share=v.get('same_scene_share', 0.0),
-                 crop_prob=v.get('crop_prob', 0.0))
+                 crop_prob=v.get('crop_prob', 0.0),
+                 same_scene_share=v.get('same_scene_share', 0.0))
   config = xoftr_tiny_roadscene.get_config()
   small = v.get('model') == 'small'
   if small:

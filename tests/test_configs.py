@@ -186,7 +186,7 @@ def test_hard_recipe_fine_tunes_the_shipped_default():
   assert all(hard[k] == v for k, v in shipped.items() if k.startswith('model.'))
   for source in config.data.train.sources.values():
     assert source.geometry['rotation']['rotation_deg'] == (-50.0, 50.0)
-    assert (source.negative_prob, source.same_scene_share, source.crop_prob) == (0.15, 0.4, 0.15)
+    assert (source.negative_prob, source.crop_prob, source.same_scene_share) == (0.15, 0.3, 0.8)
   lr = optimizer.true_learning_rate(config.optim, config.batch_size)
   assert abs(lr - 1.25e-4) < 1e-9
   schedule = optimizer.learning_rate_schedule(config.optim, lr, steps_per_epoch=123)

@@ -114,6 +114,26 @@ def tiny_pairs(tmp_path):
   return tmp_path
 
 
+def test_unrelated_negatives_keep_image1s_modality(tiny_pairs):
+  """An unrelated negative replaces image1 by another pair's image of image1's modality
+  (infrared unless the pair was swapped), so negatives stay cross-modal like the positives."""
+  source = pairs.AlignedPairs(str(tiny_pairs), folders=('vis', 'ir'), split='train', num_test=0,
+                              resize=48, random_swap=True, negative_prob=1.0)
+  options = source.options
+  images = {folder: [options.prepare(cv2.imread(str(tiny_pairs / folder / f'p{i}.png'), 0))
+                     ['image'] for i in range(4)] for folder in ('vis', 'ir')}
+  seen = set()
+  for seed in range(40):
+    example = source.load(0, np.random.default_rng(seed))
+    swapped = example['pair_id'].split('/')[2].startswith('ir')
+    found = [folder for folder, ims in images.items()
+             if any(np.array_equal(example['image1'], im) for im in ims[1:])]
+    if found:                                        # not a featureless negative
+      assert found == ['vis' if swapped else 'ir'], (seed, swapped, found)
+      seen.add(swapped)
+  assert seen == {False, True}
+
+
 def test_split_file_and_errors(tiny_pairs):
   split_file = tiny_pairs / 'split.txt'
   split_file.write_text('# name split\np0 train\np1 test\np2 train\np3 train\n')

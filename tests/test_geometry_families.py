@@ -158,49 +158,96 @@ def test_negative_pairs_have_no_ground_truth(small_config):
     sources.PairAugment(negative_prob=1.5)
 
 
-def test_same_scene_negatives_show_disjoint_windows():
-  """Two windows of one zoom, inside the image, split by at least the gap."""
-  for seed in range(200):
+def test_crop_pairs_overlap_or_are_apart():
+  """Two crops of one size inside the image, along one axis: overlapping by at least
+  CROP_OVERLAP of their length, or (same-scene negatives) apart by at least the gap."""
+  for seed in range(300):
     rng = np.random.default_rng(seed)
-    rects = []
-    for window in sources.disjoint_windows(rng, W, H):
-      corners = homography.apply(np.linalg.inv(window), [[0, 0], [W, H]])
-      assert np.all(corners >= -1e-9) and np.all(corners <= [W + 1e-9, H + 1e-9])
-      rects.append(corners)
-    (a0, a1), (b0, b1) = rects
-    np.testing.assert_allclose(a1 - a0, b1 - b0)
-    zoom = W / (a1 - a0)[0]
-    assert sources.DISJOINT_ZOOM[0] - 1e-9 <= zoom <= sources.DISJOINT_ZOOM[1] + 1e-9
-    gaps = b0 - a1        # the second window is right of or below the first
-    assert np.max(gaps / [W, H]) >= sources.WINDOW_GAP - 1e-9
+    disjoint = bool(seed % 2)
+    a, b = np.array(sources.crop_pair(rng, W, H, disjoint))
+    assert np.all(a[:2] >= 0) and np.all(a[2:] <= [W, H]) and np.all(b[:2] >= 0)
+    assert np.all(b[2:] <= [W, H])
+    np.testing.assert_array_equal(a[2:] - a[:2], b[2:] - b[:2])
+    axis = int(np.argmax(np.abs(a[:2] - b[:2]))) if np.any(a != b) else 0
+    length = (a[2:] - a[:2])[axis]
+    assert sources.CROP_LENGTH[0] - 0.01 <= length / (W, H)[axis] <= sources.CROP_LENGTH[1] + 0.01
+    overlap = length - abs(int(a[axis]) - int(b[axis]))
+    if disjoint:
+      assert -overlap >= sources.CROP_GAP * (W, H)[axis] - 1
+    else:
+      assert overlap >= sources.CROP_OVERLAP * length - 1
 
 
-def test_same_scene_negatives_and_cropped_positives(small_config):
-  """Disjoint windows of one image give no ground truth, also through square padding
-  (image0 landscape, so its points may map into image1's bottom padding); a cropped
-  positive shows the same window on both sides."""
+def test_crop_pairs_are_true_translations_and_negatives_have_no_ground_truth(small_config):
+  """A cropped positive's H_0to1 maps image0's pixels onto the same pixels of image1 (one
+  image on both sides, so values are comparable); disjoint crops of one scene and cropped
+  unrelated images give no ground truth, also through resizing and square padding."""
   rng = np.random.default_rng(1)
-  gray = cv2.GaussianBlur((rng.random((96, 144)) * 255).astype(np.uint8), (5, 5), 0)
+  gray = cv2.GaussianBlur((rng.random((96, 144)) * 255).astype(np.float32), (0, 0), 4)
+  gray = cv2.normalize(gray, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
   options = sources.ImageOptions(resize=144, df=8, pad=True)
-  same_scene = sources.PairAugment(negative_prob=1.0, same_scene_share=1.0)
-  keys = ('image0', 'image1', 'mask0', 'mask1', 'scale0', 'scale1', 'H_0to1')
-  examples = [sources.homography_example(gray, gray, np.random.default_rng(s),
-                                         homography.HomographyRanges(), options, same_scene)
-              for s in range(8)]
-  assert not np.array_equal(examples[0]['image0'], examples[0]['image1'])
-  batch = {k: jnp.asarray(np.stack([e[k] for e in examples])) for k in keys}
-  assert int(supervision.compute_supervision_coarse(batch, small_config)['spv_num_gt']) == 0
   identity = homography.HomographyRanges(scale=(1, 1), perspective=(0, 0), rotation_deg=(0, 0))
-  crop = sources.PairAugment(crop_prob=1.0)
-  example = sources.homography_example(gray, gray, np.random.default_rng(3), identity,
-                                       options, crop)
-  plain = sources.homography_example(gray, gray, np.random.default_rng(3), identity, options)
-  np.testing.assert_array_equal(example['image0'], example['image1'])
-  assert not np.array_equal(example['image0'], plain['image0'])
-  one = {k: jnp.asarray(example[k])[None] for k in keys}
-  assert int(supervision.compute_supervision_coarse(one, small_config)['spv_num_gt']) > 50
+  crops = sources.PairAugment(crop_prob=1.0)
+  keys = ('image0', 'image1', 'mask0', 'mask1', 'scale0', 'scale1', 'H_0to1')
+  for seed in range(6):
+    e = sources.homography_example(gray, gray, np.random.default_rng(seed), identity, options,
+                                   crops)
+    h_0to1 = e['H_0to1'].astype(np.float64)
+    assert np.allclose(h_0to1[:2, :2], np.eye(2)) and np.any(h_0to1[:2, 2] != 0)
+    # image0 pixel -> original crop pixel (scale0) -> image1's crop (H) -> image1 pixel.
+    s0, s1 = e['scale0'].astype(np.float64), e['scale1'].astype(np.float64)
+    ys, xs = np.mgrid[0:144, 0:144].reshape(2, -1)
+    to = (homography.apply(h_0to1, (np.stack([xs, ys], 1) + 0.5) * s0) / s1 - 0.5).astype(np.float32)
+    sampled = cv2.remap(e['image1'].astype(np.float32), to[:, 0].reshape(144, 144),
+                        to[:, 1].reshape(144, 144), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=-1).reshape(-1)
+    real1 = np.repeat(np.repeat(e['mask1'], 8, 0), 8, 1).reshape(-1)
+    inside = (sampled >= 0) & np.repeat(np.repeat(e['mask0'], 8, 0), 8, 1).reshape(-1)
+    inside &= real1[np.clip(to[:, 1].round().astype(int), 0, 143) * 144
+                    + np.clip(to[:, 0].round().astype(int), 0, 143)]
+    assert inside.mean() > 0.1
+    image0 = e['image0'].astype(np.float32).reshape(-1)
+    assert np.abs(sampled[inside] - image0[inside]).mean() < 2.0 / 255 * image0.max()
+    one = {k: jnp.asarray(e[k])[None] for k in keys}
+    assert int(supervision.compute_supervision_coarse(one, small_config)['spv_num_gt']) > 10
+  options = sources.ImageOptions(resize=128, df=8, pad=True)
+  for share in (1.0, 0.0):     # two crops of one scene; a crop of the unrelated image
+    negatives = sources.PairAugment(negative_prob=1.0, crop_prob=1.0, same_scene_share=share)
+    examples = [sources.homography_example(gray, gray, np.random.default_rng(s), identity,
+                                           options, negatives, unrelated=lambda: gray[::-1])
+                for s in range(8)]
+    assert all(e['image0'].shape == (128, 128) for e in examples)
+    batch = {k: jnp.asarray(np.stack([e[k] for e in examples])) for k in keys}
+    assert int(supervision.compute_supervision_coarse(batch, small_config)['spv_num_gt']) == 0
   with pytest.raises(ValueError, match='crop_prob'):
     sources.PairAugment(crop_prob=2.0)
+  with pytest.raises(ValueError, match='crop_prob needs pad=True'):
+    sources.homography_example(gray, gray, np.random.default_rng(0), identity,
+                               sources.ImageOptions(resize=128, df=8, pad=False), crops)
+
+
+def test_crop_layout_is_drawn_apart_from_the_class(small_config):
+  """Negatives are as frequent among cropped pairs as among the others (a crop tells
+  nothing of the class), and cropped negatives are of one scene by `same_scene_share`."""
+  gray = cv2.GaussianBlur((np.random.default_rng(0).random((60, 80)) * 255).astype(np.uint8),
+                          (3, 3), 0)
+  options = sources.ImageOptions(resize=80, df=8, pad=True)
+  augment = sources.PairAugment(negative_prob=0.3, crop_prob=0.5, same_scene_share=0.5)
+  examples = [sources.homography_example(gray, gray, np.random.default_rng(seed),
+                                         homography.HomographyRanges(), options, augment,
+                                         unrelated=lambda: gray[::-1])
+              for seed in range(400)]
+  keys = ('image0', 'image1', 'mask0', 'mask1', 'scale0', 'scale1', 'H_0to1')
+  batch = {k: jnp.asarray(np.stack([e[k] for e in examples])) for k in keys}
+  gt = np.asarray(supervision.compute_supervision_coarse(batch, small_config)['conf_matrix_gt'])
+  negative = ~gt.any((1, 2))
+  masks = np.stack([e['mask0'] for e in examples])        # [N, 10, 10]: a crop is narrower
+  cropped = (masks.any(1).sum(1) < 10) | (masks.any(2).sum(1) < 6)
+  same_scene = np.array([e['H_0to1'][0, 2] < sources.NO_OVERLAP_SHIFT * 80 for e in examples])
+  assert 0.4 < cropped.mean() < 0.6
+  assert 0.2 < negative[cropped].mean() < 0.4 and 0.2 < negative[~cropped].mean() < 0.4
+  assert not same_scene[negative & ~cropped].any()
+  assert 0.25 < same_scene[negative & cropped].mean() < 0.75
 
 
 def test_no_ground_truth_lands_in_the_padding(small_config):

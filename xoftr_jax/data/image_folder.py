@@ -49,8 +49,8 @@ class ImageFolder(sources.Source):
                rotation_range_deg=(-15.0, 15.0), coarse_stride: int = 8, name: str | None = None,
                include: str | None = None, geometry: dict | None = None,
                photometric: bool = False, thermal_invert_prob: float = 0.0,
-               negative_prob: float = 0.0, same_scene_share: float = 0.0,
-               crop_prob: float = 0.0):
+               negative_prob: float = 0.0, crop_prob: float = 0.0,
+               same_scene_share: float = 0.0):
     if augment not in (None, 'pseudo_thermal'):
       raise ValueError(f"ImageFolder augment must be None or 'pseudo_thermal', got {augment!r}")
     self.root = root
@@ -59,9 +59,8 @@ class ImageFolder(sources.Source):
     self.options = sources.ImageOptions(resize, df, pad, coarse_stride)
     self.families = sources.homography_families(geometry, scale_range, perspective_range,
                                                 rotation_range_deg)
-    self.pair_augment = sources.PairAugment.from_config(photometric, thermal_invert_prob,
-                                                        negative_prob, same_scene_share,
-                                                        crop_prob)
+    self.pair_augment = sources.PairAugment.from_config(
+        photometric, thermal_invert_prob, negative_prob, crop_prob, same_scene_share)
     self.paths = find_images(root, include)
 
   def __len__(self) -> int:
@@ -81,15 +80,20 @@ class ImageFolder(sources.Source):
       grays[thermal_side] = augment_lib.pseudo_thermal(rgb, rng)
     example = sources.homography_example(
         *grays, rng, self.families, self.options, self.pair_augment, thermal_side,
-        unrelated=lambda: self._unrelated_image(index, rng))
+        unrelated=lambda: self._unrelated_image(index, rng, thermal=thermal_side == 1
+                                                and self.augment is not None))
     name = os.path.relpath(path, self.root)
     example.update(pair_id=sources.make_pair_id(self.name, 'single', name, name),
                    dataset_name=self.name)
     return example
 
-  def _unrelated_image(self, index: int, rng: np.random.Generator) -> np.ndarray:
-    """Another image of the folder, in gray (negatives)."""
+  def _unrelated_image(self, index: int, rng: np.random.Generator,
+                       thermal: bool = False) -> np.ndarray:
+    """Another image of the folder, in gray, rendered pseudo-thermal if `thermal` (the
+    modality of the image1 it replaces; negatives)."""
     if len(self.paths) == 1:
       raise ValueError(f'{self.name}: negatives need a second image')
     other = (index + 1 + int(rng.integers(len(self.paths) - 1))) % len(self.paths)
+    if thermal:
+      return augment_lib.pseudo_thermal(io.read_image(self.paths[other], color=True), rng)
     return io.read_image(self.paths[other])

@@ -76,8 +76,8 @@ class AlignedPairs(sources.Source):
                mim_margins: tuple[float, ...] = (0.0, 0.4, 0.0, 0.0),
                pseudo_thermal: bool = False, geometry: dict | None = None,
                photometric: bool = False, thermal_invert_prob: float = 0.0,
-               negative_prob: float = 0.0, same_scene_share: float = 0.0,
-               crop_prob: float = 0.0):
+               negative_prob: float = 0.0, crop_prob: float = 0.0,
+               same_scene_share: float = 0.0):
     if len(folders) != 2:
       raise ValueError(f'folders must name two modalities, got {folders}')
     if homographies_per_pair < 1:
@@ -86,9 +86,8 @@ class AlignedPairs(sources.Source):
     self.options = sources.ImageOptions(resize, df, pad, coarse_stride)
     self.families = sources.homography_families(geometry, scale_range, perspective_range,
                                                 rotation_range_deg)
-    self.pair_augment = sources.PairAugment.from_config(photometric, thermal_invert_prob,
-                                                        negative_prob, same_scene_share,
-                                                        crop_prob)
+    self.pair_augment = sources.PairAugment.from_config(
+        photometric, thermal_invert_prob, negative_prob, crop_prob, same_scene_share)
     self.homographies_per_pair = homographies_per_pair
     self.random_swap = random_swap
     self.mim = (mim_patch_size, mim_mask_ratio, tuple(mim_margins)) if mim_patch_size else None
@@ -155,7 +154,7 @@ class AlignedPairs(sources.Source):
     else:
       example = sources.homography_example(
           *grays, rng, self.families, self.options, self.pair_augment, thermal_side,
-          unrelated=lambda: self._unrelated_image(pair, 1 - thermal_side, rng))
+          unrelated=lambda: self._unrelated_image(pair, thermal_side, rng))   # image1's modality
     names = [os.path.join(os.path.basename(os.path.dirname(p)), os.path.basename(p))
              for p in paths]
     example.update(pair_id=sources.make_pair_id(self.name, f'h{repeat}', *names),

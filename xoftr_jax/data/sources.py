@@ -229,35 +229,36 @@ class PairAugment:
   `photometric`: per-image changes (`augment.PhotometricParams`) before the
   warp, independently on both sides; `thermal_invert_prob`: white-hot <->
   black-hot on the thermal side; `negative_prob`: share of pairs with no
-  correspondence. Of those, `same_scene_share` show two disjoint windows of the
-  same aligned pair (`disjoint_windows`: the hard negative of one scene), the rest
-  replace image1 by an unrelated image (`unrelated_share` of them: another pair
-  of the source) or a featureless one (`H_0to1` maps image0 `NO_OVERLAP_SHIFT`
-  sizes away). `crop_prob`: share of the other pairs that first crop both aligned
-  images to the same zoomed window (`CROP_ZOOM`), so a zoomed view is not a cue
-  for a negative.
+  correspondence: image1 is replaced by an unrelated image (`unrelated_share` of
+  them: another pair of the source) or a featureless one (`H_0to1` maps image0
+  `NO_OVERLAP_SHIFT` sizes away). `crop_prob`: share of pairs, drawn apart from
+  `negative_prob` so that neither tells the other, shown as two crops of one size
+  at native resolution (`crop_pair`): overlapping crops of the aligned images for a
+  positive, related only by a translation; for a negative, `same_scene_share` of
+  them two disjoint crops of the same aligned pair (the hard negative of one
+  scene), the others a crop of the unrelated or featureless image1.
   """
   photometric: augment_lib.PhotometricParams | None = None
   thermal_invert_prob: float = 0.0
   negative_prob: float = 0.0
   unrelated_share: float = 0.6
-  same_scene_share: float = 0.0
   crop_prob: float = 0.0
+  same_scene_share: float = 0.0
 
   def __post_init__(self):
-    for name in ('thermal_invert_prob', 'negative_prob', 'unrelated_share', 'same_scene_share',
-                 'crop_prob'):
+    for name in ('thermal_invert_prob', 'negative_prob', 'unrelated_share', 'crop_prob',
+                 'same_scene_share'):
       value = getattr(self, name)
       if not 0.0 <= value <= 1.0:
         raise ValueError(f'{name} must be in [0, 1], got {value}')
 
   @classmethod
   def from_config(cls, photometric: bool = False, thermal_invert_prob: float = 0.0,
-                  negative_prob: float = 0.0, same_scene_share: float = 0.0,
-                  crop_prob: float = 0.0) -> 'PairAugment':
+                  negative_prob: float = 0.0, crop_prob: float = 0.0,
+                  same_scene_share: float = 0.0) -> 'PairAugment':
     return cls(augment_lib.PhotometricParams() if photometric else None,
                float(thermal_invert_prob), float(negative_prob),
-               same_scene_share=float(same_scene_share), crop_prob=float(crop_prob))
+               crop_prob=float(crop_prob), same_scene_share=float(same_scene_share))
 
   @property
   def enabled(self) -> bool:
@@ -265,53 +266,53 @@ class PairAugment:
                 or self.crop_prob)
 
 
-# Zoom of a window (both sides of a cropped positive, both sides of a same-scene
-# negative): `log_uniform` draws within these bounds. A same-scene negative's windows
-# are at least 2.1x so that two fit side by side with a gap (`WINDOW_GAP` of the image).
-CROP_ZOOM = (1.25, 2.6)
-DISJOINT_ZOOM = (2.1, 2.6)
-WINDOW_GAP = 0.04
+# A crop pair (`crop_pair`): two crops of `CROP_LENGTH` of the image along x or y (the
+# whole image along the other); overlapping by at least `CROP_OVERLAP` of their length,
+# or, for a same-scene negative, apart by at least `CROP_GAP` of the image.
+CROP_LENGTH = (0.35, 0.48)
+CROP_OVERLAP = 0.4
+CROP_GAP = 0.04
 
 
-def _log_uniform(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
-  return float(np.exp(rng.uniform(np.log(bounds[0]), np.log(bounds[1]))))
-
-
-def _window(zoom: float, x0: float, y0: float) -> np.ndarray:
-  """The homography `[3, 3]` that shows the window at (x0, y0) of size 1/zoom of the
-  image, zoomed to the whole canvas (original pixels -> window pixels)."""
-  return np.array([[zoom, 0, -zoom * x0], [0, zoom, -zoom * y0], [0, 0, 1]], np.float64)
-
-
-def random_window(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
-  """A window of zoom `CROP_ZOOM` anywhere inside a `w` x `h` image (`_window`)."""
-  zoom = _log_uniform(rng, CROP_ZOOM)
-  return _window(zoom, rng.uniform(0, w - w / zoom), rng.uniform(0, h - h / zoom))
-
-
-def disjoint_windows(rng: np.random.Generator, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
-  """Two windows (`_window`) of one zoom that do not overlap, split along x or y.
-
-  The first is left of (or above) the second, so image0's points map to negative
-  coordinates of image1, never into its bottom/right padding.
+def crop_pair(rng: np.random.Generator, w: int, h: int,
+              disjoint: bool) -> tuple[tuple[int, int, int, int], tuple[int, int, int, int]]:
+  """Two crops `(x0, y0, x1, y1)` (pixels, end exclusive) of one size of a `w` x `h` image,
+  along a random axis: overlapping (`CROP_OVERLAP`), or disjoint with a gap, in random order.
   """
-  zoom = _log_uniform(rng, DISJOINT_ZOOM)
-  size = np.array([w, h], np.float64)
   axis = int(rng.integers(2))
-  extent = size / zoom
-  gap = WINDOW_GAP * size[axis]
-  first = np.array([rng.uniform(0, size[a] - extent[a]) for a in (0, 1)])
-  second = np.array([rng.uniform(0, size[a] - extent[a]) for a in (0, 1)])
-  first[axis] = rng.uniform(0, size[axis] - 2 * extent[axis] - gap)
-  second[axis] = rng.uniform(first[axis] + extent[axis] + gap, size[axis] - extent[axis])
-  return _window(zoom, *first), _window(zoom, *second)
+  size = (w, h)[axis]
+  length = max(1, int(round(rng.uniform(*CROP_LENGTH) * size)))
+  if disjoint:
+    gap = max(2, int(round(CROP_GAP * size)))
+    if 2 * length + gap > size:
+      raise ValueError(f'a {w} x {h} image is too small for two disjoint crops')
+    first = int(rng.integers(0, size - 2 * length - gap + 1))
+    second = int(rng.integers(first + length + gap, size - length + 1))
+    starts = (first, second) if rng.random() < 0.5 else (second, first)
+  else:
+    first = int(rng.integers(0, size - length + 1))
+    reach = int((1.0 - CROP_OVERLAP) * length)
+    starts = (first, int(rng.integers(max(0, first - reach),
+                                      min(size - length, first + reach) + 1)))
+
+  def box(start):
+    return (start, 0, start + length, h) if axis == 0 else (0, start, w, start + length)
+
+  return box(starts[0]), box(starts[1])
+
+
+def _crop(image: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+  x0, y0, x1, y1 = box
+  return np.ascontiguousarray(image[y0:y1, x0:x1])
 
 
 def homography_example(gray0: np.ndarray, gray1: np.ndarray, rng: np.random.Generator,
                        families, options: ImageOptions,
                        pair_augment: PairAugment = PairAugment(), thermal_side: int = 1,
                        unrelated: Callable[[], np.ndarray] | None = None) -> dict:
-  """Warps `gray1` (aligned with `gray0`) by a random homography into image1.
+  """Warps `gray1` (aligned with `gray0`) by a random homography into image1, or
+  crops both (`PairAugment.crop_prob`: then image0 and image1 are crops, `H_0to1` a
+  translation, and a negative's crops may be disjoint).
 
   `families`: a `HomographyRanges` or `homography_families(...)`. `H_0to1`
   maps original-resolution (x, y) of image0 to original-resolution (x, y) of
@@ -328,6 +329,9 @@ def homography_example(gray0: np.ndarray, gray1: np.ndarray, rng: np.random.Gene
     families = ((1.0, families),)
   h, w = gray1.shape
   negative = pair_augment.negative_prob and rng.random() < pair_augment.negative_prob
+  cropped = pair_augment.crop_prob and rng.random() < pair_augment.crop_prob
+  if cropped and not options.pad:
+    raise ValueError('crop_prob needs pad=True: crops change the aspect ratio')
   if pair_augment.photometric is not None:
     grays = [augment_lib.photometric(
         g, rng, pair_augment.photometric,
@@ -336,24 +340,28 @@ def homography_example(gray0: np.ndarray, gray1: np.ndarray, rng: np.random.Gene
     gray0, gray1 = grays
   elif pair_augment.thermal_invert_prob and rng.random() < pair_augment.thermal_invert_prob:
     gray0, gray1 = (255 - gray0, gray1) if thermal_side == 0 else (gray0, 255 - gray1)
-  if negative and pair_augment.same_scene_share and rng.random() < pair_augment.same_scene_share:
-    window0, window1 = disjoint_windows(rng, w, h)
-    gray0 = homography.warp_image(gray0, window0, w, h)[0]
-    image1 = homography.warp_image(gray1, window1, w, h)[0]
-    h_0to1 = window1 @ np.linalg.inv(window0)
-  elif negative:
+  same_scene = (cropped and negative and pair_augment.same_scene_share
+                and rng.random() < pair_augment.same_scene_share)
+  if cropped:
+    box0, box1 = crop_pair(rng, w, h, disjoint=bool(same_scene))
+  if negative and not same_scene:
     if unrelated is not None and rng.random() < pair_augment.unrelated_share:
-      image1 = cv2.resize(unrelated(), (w, h))
+      gray1 = cv2.resize(unrelated(), (w, h))
     else:
-      image1 = augment_lib.featureless_image(rng, (h, w))
-    shift = NO_OVERLAP_SHIFT * max(w, h)
-    h_0to1 = np.array([[1, 0, shift], [0, 1, shift], [0, 0, 1]], np.float64)
+      gray1 = augment_lib.featureless_image(rng, (h, w))
+  if cropped:
+    # Crop coordinates: image0 -> the aligned original (+ box0's corner) -> image1 (- box1's).
+    gray0, image1 = _crop(gray0, box0), _crop(gray1, box1)
+    h_0to1 = np.array([[1, 0, box0[0] - box1[0]], [0, 1, box0[1] - box1[1]], [0, 0, 1]],
+                      np.float64)
+  elif negative:
+    image1 = gray1
   else:
-    if pair_augment.crop_prob and rng.random() < pair_augment.crop_prob:
-      window = random_window(rng, w, h)
-      gray0, gray1 = (homography.warp_image(g, window, w, h)[0] for g in (gray0, gray1))
     h_0to1, _ = homography.sample_mixture(rng, w, h, families)
     image1, _ = homography.warp_image(gray1, h_0to1, w, h)
+  if negative and not same_scene:
+    shift = NO_OVERLAP_SHIFT * max(w, h)
+    h_0to1 = np.array([[1, 0, shift], [0, 1, shift], [0, 0, 1]], np.float64)
   example = io.pair_fields(options.prepare(gray0), options.prepare(image1))
   example.update(H_0to1=h_0to1.astype(np.float32), warp_kind=np.int32(WARP_HOMOGRAPHY))
   return example
