@@ -1,4 +1,5 @@
 """Homography sources: aligned pairs (RoadScene) and image folders (METU visible samples)."""
+import collections
 import os
 
 import cv2
@@ -114,24 +115,33 @@ def tiny_pairs(tmp_path):
   return tmp_path
 
 
-def test_unrelated_negatives_keep_image1s_modality(tiny_pairs):
+@pytest.mark.parametrize('pseudo', [False, True])
+def test_unrelated_negatives_keep_image1s_modality(tiny_pairs, pseudo):
   """An unrelated negative replaces image1 by another pair's image of image1's modality
-  (infrared unless the pair was swapped), so negatives stay cross-modal like the positives."""
+  (thermal unless the pair was swapped; pseudo-thermal for a pseudo_thermal source), so
+  negatives stay cross-modal like the positives."""
   source = pairs.AlignedPairs(str(tiny_pairs), folders=('vis', 'ir'), split='train', num_test=0,
-                              resize=48, random_swap=True, negative_prob=1.0)
+                              resize=48, random_swap=True, negative_prob=1.0,
+                              pseudo_thermal=pseudo, geometry={'identity': dict(
+                                  weight=1, scale=(1, 1), perspective=(0, 0),
+                                  rotation_deg=(0, 0))})   # image1 exactly the file
   options = source.options
   images = {folder: [options.prepare(cv2.imread(str(tiny_pairs / folder / f'p{i}.png'), 0))
                      ['image'] for i in range(4)] for folder in ('vis', 'ir')}
-  seen = set()
-  for seed in range(40):
+  seen = collections.Counter()
+  for seed in range(60):
     example = source.load(0, np.random.default_rng(seed))
-    swapped = example['pair_id'].split('/')[2].startswith('ir')
+    swapped = 'pseudo_thermal' not in example['pair_id'].split('/')[-1] if pseudo else (
+        example['pair_id'].split('/')[2].startswith('ir'))
     found = [folder for folder, ims in images.items()
              if any(np.array_equal(example['image1'], im) for im in ims[1:])]
-    if found:                                        # not a featureless negative
-      assert found == ['vis' if swapped else 'ir'], (seed, swapped, found)
-      seen.add(swapped)
-  assert seen == {False, True}
+    # Unrelated (not featureless) negatives show another pair's file, or, pseudo-thermal
+    # and unswapped, a rendering of one (no file matches; told from featureless by its std).
+    expected = ['vis'] if swapped else ([] if pseudo else ['ir'])
+    if found or (pseudo and not swapped and example['image1'].std() > 0.1):
+      assert found == expected, (seed, swapped, found)
+      seen[swapped] += 1
+  assert seen[False] and seen[True]
 
 
 def test_split_file_and_errors(tiny_pairs):

@@ -150,6 +150,8 @@ def test_negative_pairs_have_no_ground_truth(small_config):
            for k in ('image0', 'image1', 'mask0', 'mask1', 'scale0', 'scale1', 'H_0to1')}
   spv = supervision.compute_supervision_coarse(batch, small_config)
   assert int(spv['spv_num_gt']) == 0
+  # image1 is warped like a positive's: the paper's family leaves a black corner or edge.
+  assert all((e['image1'][:96] == 0).any() for e in examples)
   positives = sources.homography_example(gray, gray, np.random.default_rng(0),
                                          homography.HomographyRanges(), options)
   one = {k: jnp.asarray(positives[k])[None] for k in batch}
@@ -176,6 +178,11 @@ def test_crop_pairs_overlap_or_are_apart():
       assert -overlap >= sources.CROP_GAP * (W, H)[axis] - 1
     else:
       assert overlap >= sources.CROP_OVERLAP * length - 1
+  # Two disjoint crops fit on every side length (rounding once overshot one by a pixel).
+  for size in range(50, 1000, 7):
+    for seed in range(20):
+      a, b = sources.crop_pair(np.random.default_rng(seed), size, size, disjoint=True)
+      assert max(a[2], b[2]) <= size and max(a[3], b[3]) <= size
 
 
 def test_crop_pairs_are_true_translations_and_negatives_have_no_ground_truth(small_config):

@@ -743,7 +743,7 @@ class _Unpickler:
           found = _GLOBALS.get((module, attr))
           if found is None:
             plain = all(re.fullmatch(r'[\w.]{1,200}', x, re.ASCII) for x in (module, attr))
-            named = f'{module}.{attr}' if plain else f'{shown(module)!r} {shown(attr)!r}'
+            named = f'{module}.{attr}' if plain else f'{module[:200]!r} {attr[:200]!r}'
             raise CheckpointError(
                 f'refusing to unpickle the global {named}. Only '
                 'tensor state dicts are read (no code from checkpoint files is executed); save '
@@ -792,9 +792,11 @@ _TORCH_VERSIONS = range(1, 11)
 
 
 def _check_torch_records(archive: _Archive) -> None:
-  """The records torch's reader checks before it reads the pickle: a `version` (torch reads
-  `.data/version` first) within the versions it supports, a `.storage_alignment`, if any, that
-  is an integer, and no `constants.pkl` (a TorchScript archive, which weights_only refuses)."""
+  """The records torch's reader checks before it reads the pickle, at least as strictly (it
+  also takes spellings torch.save never writes, such as '+3' or '64\\n'; they are refused
+  here): a `version` (`.data/version` first) within the versions torch supports, a
+  `.storage_alignment`, if any, that is an integer, and no `constants.pkl` (a TorchScript
+  archive, which weights_only refuses)."""
   if archive.record('constants.pkl') is not None:
     raise CheckpointError('the archive has a constants.pkl: a TorchScript archive, which '
                           'torch.load(weights_only=True) refuses')
@@ -815,7 +817,7 @@ def _check_torch_records(archive: _Archive) -> None:
     if not re.fullmatch(rb'[0-9]{1,20}', raw):
       raise CheckpointError('the archive\'s .storage_alignment record is '
                             f'{shown(raw.decode("latin-1"))}, not an integer (torch.save '
-                            'writes 64; torch refuses others)')
+                            'writes 64)')
 
 
 def _read_torch(zf: zipfile.ZipFile, limit: int) -> dict[str, np.ndarray]:

@@ -154,16 +154,20 @@ class AlignedPairs(sources.Source):
     else:
       example = sources.homography_example(
           *grays, rng, self.families, self.options, self.pair_augment, thermal_side,
-          unrelated=lambda: self._unrelated_image(pair, thermal_side, rng))   # image1's modality
+          unrelated=lambda: self._unrelated_image(pair, thermal_side == 1, rng))
     names = [os.path.join(os.path.basename(os.path.dirname(p)), os.path.basename(p))
              for p in paths]
     example.update(pair_id=sources.make_pair_id(self.name, f'h{repeat}', *names),
                    dataset_name=self.name)
     return example
 
-  def _unrelated_image(self, pair: int, modality: int, rng: np.random.Generator) -> np.ndarray:
-    """Image `modality` (0 = folders[0]) of a random pair other than `pair` (negatives)."""
+  def _unrelated_image(self, pair: int, thermal: bool, rng: np.random.Generator) -> np.ndarray:
+    """An image of a random pair other than `pair`, of the modality of the image1 it
+    replaces (negatives): its thermal image (pseudo-thermal for `pseudo_thermal` sources) if
+    `thermal`, else its visible one."""
     if len(self.pairs) == 1:
       raise ValueError(f'{self.name}: negatives need a second pair in the split')
     other = (pair + 1 + int(rng.integers(len(self.pairs) - 1))) % len(self.pairs)
-    return io.read_image(self.pairs[other][1 + modality])
+    if self.pseudo_thermal and thermal:
+      return augment_lib.pseudo_thermal(io.read_image(self.pairs[other][1], color=True), rng)
+    return io.read_image(self.pairs[other][1 + int(thermal and not self.pseudo_thermal)])

@@ -284,7 +284,8 @@ def crop_pair(rng: np.random.Generator, w: int, h: int,
   length = max(1, int(round(rng.uniform(*CROP_LENGTH) * size)))
   if disjoint:
     gap = max(2, int(round(CROP_GAP * size)))
-    if 2 * length + gap > size:
+    length = min(length, (size - gap) // 2)     # rounding may overshoot by a pixel
+    if length < 1:
       raise ValueError(f'a {w} x {h} image is too small for two disjoint crops')
     first = int(rng.integers(0, size - 2 * length - gap + 1))
     second = int(rng.integers(first + length + gap, size - length + 1))
@@ -354,8 +355,9 @@ def homography_example(gray0: np.ndarray, gray1: np.ndarray, rng: np.random.Gene
     gray0, image1 = _crop(gray0, box0), _crop(gray1, box1)
     h_0to1 = np.array([[1, 0, box0[0] - box1[0]], [0, 1, box0[1] - box1[1]], [0, 0, 1]],
                       np.float64)
-  elif negative:
-    image1 = gray1
+  elif negative:   # warped like a positive's image1, so a black border is no cue either
+    image1, _ = homography.warp_image(gray1, homography.sample_mixture(rng, w, h, families)[0],
+                                      w, h)
   else:
     h_0to1, _ = homography.sample_mixture(rng, w, h, families)
     image1, _ = homography.warp_image(gray1, h_0to1, w, h)
