@@ -230,7 +230,8 @@ class PairAugment:
   warp, independently on both sides; `thermal_invert_prob`: white-hot <->
   black-hot on the thermal side; `negative_prob`: share of pairs with no
   correspondence: image1 is replaced by an unrelated image (`unrelated_share` of
-  them: another pair of the source) or a featureless one (`H_0to1` maps image0
+  them: another pair's, of image1's modality) or a featureless one, warped by a
+  homography of the family as a positive's image1 is (`H_0to1` maps image0
   `NO_OVERLAP_SHIFT` sizes away). `crop_prob`: share of pairs, drawn apart from
   `negative_prob` so that neither tells the other, shown as two crops of one size
   at native resolution (`crop_pair`): overlapping crops of the aligned images for a
