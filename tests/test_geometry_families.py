@@ -170,7 +170,7 @@ def test_crop_pairs_overlap_or_are_apart():
     assert np.all(a[:2] >= 0) and np.all(a[2:] <= [W, H]) and np.all(b[:2] >= 0)
     assert np.all(b[2:] <= [W, H])
     np.testing.assert_array_equal(a[2:] - a[:2], b[2:] - b[:2])
-    axis = int(np.argmax(np.abs(a[:2] - b[:2]))) if np.any(a != b) else 0
+    axis = 0 if a[2] - a[0] < W else 1      # the cropped side (the other is whole)
     length = (a[2:] - a[:2])[axis]
     assert sources.CROP_LENGTH[0] - 0.01 <= length / (W, H)[axis] <= sources.CROP_LENGTH[1] + 0.01
     overlap = length - abs(int(a[axis]) - int(b[axis]))

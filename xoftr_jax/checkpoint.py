@@ -703,14 +703,13 @@ class _Unpickler:
           self._charge(_SLOT_COST)
           marks.append(len(stack))
         elif name in ('BINPUT', 'LONG_BINPUT'):
-          index = arg
-          if index > len(memo):
-            raise CheckpointError(f'pickle memo index {index:,} at byte {pos} is out of order')
-          if index == len(memo):
+          if arg > len(memo):
+            raise CheckpointError(f'pickle memo index {arg:,} at byte {pos} is out of order')
+          if arg == len(memo):
             self._charge(_SLOT_COST)
             memo.append(top())
           else:
-            memo[index] = top()
+            memo[arg] = top()
         elif name in ('BINGET', 'LONG_BINGET'):
           if arg >= len(memo):
             raise CheckpointError(f'pickle memo index {arg:,} at byte {pos} was never stored')
